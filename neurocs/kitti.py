@@ -1,0 +1,430 @@
+"""KITTI file formats: readers and writers, strict, with errors that name the file, line and field.
+
+* label_2: 15 columns ``type trunc occ alpha x1 y1 x2 y2 h w l x y z ry``; result files add a 16th
+  column (score). One space between fields. A frame with no objects is an empty file.
+* calib: ``P0..P3`` (3x4), ``R0_rect`` (3x3), ``Tr_velo_to_cam`` and ``Tr_imu_to_velo`` (3x4).
+* velodyne: float32 x 4 (x, y, z, reflectance) in the Lidar frame.
+* depth completion PNG: uint16, metres x 256, 0 = invalid. PENet writes a 352 x 1216 bottom crop
+  (rows H-352.., columns centred); :func:`read_depth_png` maps it back onto the full image.
+* instance PNG (our format): uint16, 0 = background, k = label row k + 1.
+* KINS-style COCO json: polygons or RLE per instance, matched to label rows by 2D IoU.
+"""
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+LABEL_COLUMNS = 15
+RESULT_COLUMNS = 16
+_FIELDS = ["type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x", "y", "z", "ry", "score"]
+
+
+class KittiFormatError(ValueError):
+    """A KITTI file is malformed. The message names the file (and line / field where known)."""
+
+
+@dataclass
+class Labels:
+    """The rows of one label_2 or result file as arrays (N rows).
+
+    dims are (h, w, l); loc is the bottom centre in the camera frame; score is 1 for label files."""
+    type: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="<U16"))  # [N] str
+    truncated: np.ndarray = field(default_factory=lambda: np.zeros(0))           # [N] float
+    occluded: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # [N] int 0..3 (-1 DontCare)
+    alpha: np.ndarray = field(default_factory=lambda: np.zeros(0))               # [N]
+    bbox: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))           # [N, 4] x1 y1 x2 y2 px
+    dims: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))           # [N, 3] h w l
+    loc: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))            # [N, 3] bottom centre
+    ry: np.ndarray = field(default_factory=lambda: np.zeros(0))                  # [N]
+    score: np.ndarray = field(default_factory=lambda: np.zeros(0))               # [N]
+
+    def __len__(self) -> int:
+        return len(self.type)
+
+    def subset(self, idx) -> "Labels":
+        idx = np.asarray(idx)
+        return Labels(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
+
+    @staticmethod
+    def concatenate(parts: list["Labels"]) -> "Labels":
+        if not parts:
+            return Labels()
+        return Labels(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in Labels.__dataclass_fields__})
+
+    @staticmethod
+    def from_arrays(type, truncated, occluded, alpha, bbox, dims, loc, ry, score=None) -> "Labels":
+        n = len(type)
+        return Labels(
+            type=np.asarray(type, dtype="<U16"), truncated=np.asarray(truncated, np.float64).reshape(n),
+            occluded=np.asarray(occluded, np.int64).reshape(n), alpha=np.asarray(alpha, np.float64).reshape(n),
+            bbox=np.asarray(bbox, np.float64).reshape(n, 4), dims=np.asarray(dims, np.float64).reshape(n, 3),
+            loc=np.asarray(loc, np.float64).reshape(n, 3), ry=np.asarray(ry, np.float64).reshape(n),
+            score=np.ones(n) if score is None else np.asarray(score, np.float64).reshape(n))
+
+
+def read_label(path, result: bool | None = False) -> Labels:
+    """Read a label_2 file (result=False, 15 columns), a result file (True, 16) or either (None)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise KittiFormatError(f"{path}: file not found") from None
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        allowed = {False: (LABEL_COLUMNS,), True: (RESULT_COLUMNS,), None: (LABEL_COLUMNS, RESULT_COLUMNS)}[result]
+        if len(parts) not in allowed:
+            want = " or ".join(str(a) for a in allowed)
+            raise KittiFormatError(f"{path}:{lineno}: expected {want} fields, got {len(parts)}: {line!r}")
+        vals = []
+        for i, p in enumerate(parts[1:], 1):
+            try:
+                v = float(p)
+            except ValueError:
+                raise KittiFormatError(f"{path}:{lineno}: field {i + 1} ({_FIELDS[i]}) is not a number: {p!r}") from None
+            if not np.isfinite(v):
+                raise KittiFormatError(f"{path}:{lineno}: field {i + 1} ({_FIELDS[i]}) is not finite: {p!r}")
+            vals.append(v)
+        if len(vals) == LABEL_COLUMNS - 1:
+            vals.append(1.0)
+        rows.append((parts[0], vals))
+    if not rows:
+        return Labels()
+    v = np.array([r[1] for r in rows], dtype=np.float64)
+    return Labels(type=np.array([r[0] for r in rows], dtype="<U16"), truncated=v[:, 0],
+                  occluded=v[:, 1].astype(np.int64), alpha=v[:, 2], bbox=v[:, 3:7], dims=v[:, 7:10],
+                  loc=v[:, 10:13], ry=v[:, 13], score=v[:, 14])
+
+
+def format_label_rows(labels: Labels, with_score: bool) -> str:
+    lines = []
+    for i in range(len(labels)):
+        vals = [labels.truncated[i], labels.occluded[i], labels.alpha[i], *labels.bbox[i], *labels.dims[i],
+                *labels.loc[i], labels.ry[i]]
+        s = f"{labels.type[i]} {vals[0]:.2f} {int(vals[1])} " + " ".join(f"{x:.2f}" for x in vals[2:])
+        if with_score:
+            s += f" {labels.score[i]:.4f}"
+        lines.append(s)
+    return "".join(line + "\n" for line in lines)
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Write via a temporary file and rename, so a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_label(path, labels: Labels, with_score: bool = False) -> None:
+    """Write a label_2 (with_score=False) or result file (True). Empty Labels -> empty file."""
+    atomic_write_text(path, format_label_rows(labels, with_score))
+
+
+@dataclass
+class Calib:
+    """One frame's calibration. Matrices as float64 arrays."""
+    P0: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    P3: np.ndarray
+    R0_rect: np.ndarray        # [3, 3]
+    Tr_velo_to_cam: np.ndarray  # [3, 4]
+    Tr_imu_to_velo: np.ndarray  # [3, 4]
+
+
+_CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4), "R0_rect": (3, 3),
+                 "Tr_velo_to_cam": (3, 4), "Tr_imu_to_velo": (3, 4)}
+_CALIB_ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo"}
+
+
+def read_calib(path) -> Calib:
+    path = Path(path)
+    if not path.exists():
+        raise KittiFormatError(f"{path}: calibration file not found")
+    found: dict[str, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        if ":" not in line:
+            raise KittiFormatError(f"{path}:{lineno}: expected 'NAME: values', got {line!r}")
+        key, rest = line.split(":", 1)
+        key = _CALIB_ALIASES.get(key.strip(), key.strip())
+        if key not in _CALIB_SHAPES:
+            continue
+        try:
+            vals = np.array([float(x) for x in rest.split()], dtype=np.float64)
+        except ValueError:
+            raise KittiFormatError(f"{path}:{lineno}: {key} has a non-numeric value") from None
+        shape = _CALIB_SHAPES[key]
+        if vals.size != shape[0] * shape[1]:
+            raise KittiFormatError(f"{path}:{lineno}: {key} needs {shape[0] * shape[1]} values, got {vals.size}")
+        found[key] = vals.reshape(shape)
+    required = ["P2", "R0_rect", "Tr_velo_to_cam"]
+    missing = [k for k in required if k not in found]
+    if missing:
+        raise KittiFormatError(f"{path}: calibration is missing {', '.join(missing)}")
+    for k in ("P0", "P1", "P3"):
+        found.setdefault(k, found["P2"].copy())
+    found.setdefault("Tr_imu_to_velo", np.hstack([np.eye(3), np.zeros((3, 1))]))
+    return Calib(**found)
+
+
+def write_calib(path, calib: Calib) -> None:
+    lines = [f"{k}: " + " ".join(f"{v:.12e}" for v in np.asarray(getattr(calib, k)).ravel())
+             for k in _CALIB_SHAPES]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def read_velodyne(path) -> np.ndarray:
+    """[N, 4] float32 (x, y, z, reflectance). Non-finite points are dropped with a counted warning."""
+    path = Path(path)
+    if not path.exists():
+        raise KittiFormatError(f"{path}: velodyne file not found")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % 4:
+        raise KittiFormatError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (float32 x 4)")
+    pts = raw.reshape(-1, 4)
+    good = np.isfinite(pts).all(1)
+    if not good.all():
+        warnings.warn(f"{path}: dropped {int((~good).sum())} non-finite Lidar points of {len(pts)}")
+        pts = pts[good]
+    return pts
+
+
+def write_velodyne(path, pts: np.ndarray) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    np.ascontiguousarray(pts, dtype=np.float32).tofile(tmp)
+    os.replace(tmp, path)
+
+
+def read_image(path) -> np.ndarray:
+    """RGB uint8 [H, W, 3]. An unreadable or truncated file is an error naming it."""
+    path = Path(path)
+    if not path.exists():
+        raise KittiFormatError(f"{path}: image not found")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise KittiFormatError(f"{path}: cannot decode image (truncated or not a PNG/JPEG)")
+    return img[:, :, ::-1].copy()
+
+
+def write_png(path, array: np.ndarray) -> None:
+    """Write RGB uint8 [H, W, 3] or single-channel uint8/uint16 [H, W] PNG atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    a = np.asarray(array)
+    if a.ndim == 3:
+        a = a[:, :, ::-1]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise IOError(f"{path}: PNG encoding failed")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(buf.tobytes())
+    os.replace(tmp, path)
+
+
+def read_split(path) -> list[str]:
+    path = Path(path)
+    if not path.exists():
+        raise KittiFormatError(f"{path}: split file not found")
+    ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    for i, fid in enumerate(ids, 1):
+        if not fid.isdigit():
+            raise KittiFormatError(f"{path}:{i}: frame id {fid!r} is not a number")
+    return [f"{int(x):06d}" for x in ids]
+
+
+def write_split(path, ids) -> None:
+    atomic_write_text(path, "".join(f"{i}\n" for i in ids))
+
+
+PENET_CROP = (352, 1216)
+
+
+def read_depth_png(path, image_shape=None) -> np.ndarray:
+    """Depth completion PNG -> float32 metres [H, W], 0 = invalid.
+
+    When image_shape=(H, W) is given and the PNG is PENet's 352 x 1216 bottom crop, it is placed back on
+    the full image (rows H-352.., columns (W-1216)//2..); other mismatches are an error."""
+    path = Path(path)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise KittiFormatError(f"{path}: cannot read depth PNG")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise KittiFormatError(f"{path}: depth PNG must be single-channel uint16, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / 256.0
+    if image_shape is not None and tuple(depth.shape) != tuple(image_shape):
+        H, W = image_shape
+        ch, cw = depth.shape
+        if ch <= H and cw <= W and (ch, cw) == PENET_CROP:
+            full = np.zeros((H, W), np.float32)
+            j = (W - cw) // 2
+            full[H - ch:, j:j + cw] = depth
+            return full
+        raise KittiFormatError(f"{path}: depth size {depth.shape} does not match image size {tuple(image_shape)}")
+    return depth
+
+
+def write_depth_png(path, depth_m: np.ndarray) -> None:
+    d = np.clip(np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0) * 256.0, 0, 65535)
+    write_png(path, np.round(d).astype(np.uint16))
+
+
+def read_instance_png(path) -> np.ndarray:
+    """Instance-id PNG -> int32 [H, W]: 0 background, k = label row k + 1."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise KittiFormatError(f"{path}: cannot read instance PNG")
+    if raw.ndim != 2:
+        raise KittiFormatError(f"{path}: instance PNG must be single-channel, got shape {raw.shape}")
+    return raw.astype(np.int32)
+
+
+def write_instance_png(path, ids: np.ndarray) -> None:
+    write_png(path, np.asarray(ids).astype(np.uint16))
+
+
+# ---------------------------------------------------------------- KINS / COCO masks
+
+def rle_decode(rle: dict, height: int, width: int) -> np.ndarray:
+    """COCO RLE (uncompressed ``counts`` list or compressed string) -> bool mask [H, W] (column-major)."""
+    counts = rle["counts"]
+    if isinstance(counts, str):
+        counts = _rle_string_to_counts(counts)
+    flat = np.zeros(height * width, dtype=bool)
+    pos, val = 0, False
+    for c in counts:
+        if val:
+            flat[pos:pos + c] = True
+        pos += c
+        val = not val
+    return flat.reshape(width, height).T
+
+
+def _rle_string_to_counts(s: str) -> list[int]:
+    """Decode pycocotools' compressed RLE string (LEB128-like, 5 bits per char, delta-coded)."""
+    counts: list[int] = []
+    p = 0
+    while p < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            c = ord(s[p]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
+def rle_encode(mask: np.ndarray) -> dict:
+    """bool [H, W] -> uncompressed COCO RLE (column-major runs, starting with a run of zeros)."""
+    flat = np.asarray(mask, bool).T.ravel()
+    if flat.size == 0:
+        return {"counts": [], "size": [int(mask.shape[0]), int(mask.shape[1])]}
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    runs = np.diff(np.concatenate([[0], change, [flat.size]])).tolist()
+    if flat[0]:
+        runs = [0] + runs
+    return {"counts": [int(r) for r in runs], "size": [int(mask.shape[0]), int(mask.shape[1])]}
+
+
+def decode_segmentation(seg, height: int, width: int) -> np.ndarray:
+    """Polygons (list of [x0, y0, x1, y1, ...]) or RLE -> bool mask [H, W]."""
+    if isinstance(seg, dict):
+        return rle_decode(seg, height, width)
+    mask = np.zeros((height, width), np.uint8)
+    for poly in seg:
+        pts = np.round(np.asarray(poly, np.float64).reshape(-1, 2)).astype(np.int32)
+        cv2.fillPoly(mask, [pts], 1)
+    return mask.astype(bool)
+
+
+def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of [N, 4] and [M, 4] boxes (x1, y1, x2, y2) -> [N, M]."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    iw = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def read_kins_masks(path, image_id: int, labels: Labels, image_shape, min_iou: float = 0.5):
+    """Masks of one frame from a KINS-style COCO json, matched to label rows by 2D IoU.
+
+    Returns (visible [N, H, W] bool, amodal [N, H, W] bool, layer [N] int, -1 where unmatched).
+    Each annotation may carry ``i_segm`` (inmodal/visible) and ``a_segm`` (amodal), or plain
+    ``segmentation`` (taken as visible); ``ico_id``/``layer_order`` keeps KINS's depth order
+    (smaller = closer). Matching is greedy by IoU of the annotation's ``bbox`` (x, y, w, h) to the label's
+    2D box."""
+    path = Path(path)
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise KittiFormatError(f"{path}: cannot read KINS json: {e}") from None
+    H, W = image_shape
+    anns = [a for a in data.get("annotations", []) if int(a.get("image_id", -1)) == int(image_id)]
+    n = len(labels)
+    vis = np.zeros((n, H, W), bool)
+    amo = np.zeros((n, H, W), bool)
+    layer = np.full(n, -1, np.int64)
+    if not anns or n == 0:
+        return vis, amo, layer
+    boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
+                      for a in anns], np.float64)
+    iou = box_iou_2d(labels.bbox, boxes)
+    used_l, used_a = set(), set()
+    for flat in np.argsort(-iou, axis=None):
+        li, ai = np.unravel_index(flat, iou.shape)
+        if iou[li, ai] < min_iou:
+            break
+        if li in used_l or ai in used_a:
+            continue
+        used_l.add(li)
+        used_a.add(ai)
+        a = anns[ai]
+        try:
+            vseg = a.get("i_segm", a.get("inmodal_seg", a.get("segmentation")))
+            aseg = a.get("a_segm", a.get("amodal_seg", vseg))
+            vis[li] = decode_segmentation(vseg, H, W)
+            amo[li] = decode_segmentation(aseg, H, W)
+        except (KeyError, TypeError, ValueError) as e:
+            raise KittiFormatError(f"{path}: annotation {a.get('id', ai)} has a bad segmentation: {e}") from None
+        layer[li] = int(a.get("layer_order", a.get("ico_id", ai)))
+    return vis, amo, layer
+
+
+def write_kins_json(path, frames: list[dict]) -> None:
+    """frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer)]}."""
+    images, anns = [], []
+    aid = 1
+    for f in frames:
+        images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
+        for row, bbox, vis, amo, layer in f["masks"]:
+            x1, y1, x2, y2 = [float(v) for v in bbox]
+            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": 1, "label_row": int(row),
+                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": rle_encode(vis), "a_segm": rle_encode(amo),
+                         "area": int(np.asarray(vis).sum()), "layer_order": int(layer), "iscrowd": 0})
+            aid += 1
+    data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
+    atomic_write_text(path, json.dumps(data, separators=(",", ":")))

@@ -1,0 +1,1 @@
+"""stage2_labels stage package."""

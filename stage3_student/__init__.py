@@ -1,0 +1,1 @@
+"""stage3_student stage package."""
