@@ -1,0 +1,48 @@
+# Real KITTI with the paper's settings. Point dataset.root at a KITTI object root:
+#   <root>/training/{image_2,label_2,calib,velodyne}/  <root>/training/depth_dense/ (PENet, optional)
+#   <root>/training/kins/instances.json (KINS masks)   <root>/ImageSets/{train,val}.txt
+# and dataset.detections at a folder of base-detector result files: <detections>/{train,val}/NNNNNN.txt
+# (e.g. DID-M3D outputs; their z column is the direct depth used by scale fusion).
+run:
+  name: kitti
+  runs_dir: ../runs
+  device: auto
+  seed: 0
+  num_threads: 0
+
+dataset:
+  kind: kitti
+  root: /data/kitti/object
+  detections: /data/kitti/did_m3d_results
+  instance_format: kins
+  kins_json: kins/instances.json
+  depth_dir: depth_dense
+  train_split: train
+  val_split: val
+
+stage1:
+  variant: M
+  num_bases: 64             # paper
+  levels: [16, 32, 64, 128]
+  feat_dim: 4
+  hidden: 64
+  n_samples: 64
+  rays_per_instance: 256
+  instances_per_batch: 64
+  steps: 60000
+
+stage2:
+  splits: [train, val]
+  max_side: 128
+  n_samples: 96
+
+stage3:
+  backbone: resnet50        # paper
+  crop_size: 128
+  epochs: 60
+  batch_size: 64
+
+stage4:
+  nocs_source: student
+  fusion: true
+  splits: [val]

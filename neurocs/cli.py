@@ -1,0 +1,182 @@
+"""``neurocs-pipeline``: the command line of the whole pipeline.
+
+Stages may contribute commands (e.g. stage 2's ``inspect``) through the ``neurocs.commands`` entry
+point group, so the core imports no stage.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import click
+
+from neurocs.config import ConfigError, PipelineConfig, describe_fields, dump_config, load_config
+
+
+def _default_config() -> str | None:
+    p = Path("pipeline.yaml")
+    return str(p) if p.exists() else None
+
+
+class _Ctx:
+    def __init__(self, config_path, overrides):
+        self.config_path = config_path
+        self.overrides = list(overrides)
+
+    def load(self, extra=()) -> PipelineConfig:
+        try:
+            return load_config(self.config_path, self.overrides + list(extra))
+        except ConfigError as e:
+            raise click.ClickException(str(e)) from None
+
+
+_set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                           help="override a config value, e.g. --set stage3.epochs=2 (repeatable)")
+
+
+class _Group(click.Group):
+    def list_commands(self, ctx):
+        self._load_plugins()
+        return super().list_commands(ctx)
+
+    def get_command(self, ctx, name):
+        self._load_plugins()
+        return super().get_command(ctx, name)
+
+    def _load_plugins(self):
+        if getattr(self, "_plugins_loaded", False):
+            return
+        self._plugins_loaded = True
+        for ep in metadata.entry_points(group="neurocs.commands"):
+            if ep.name in self.commands:
+                continue
+            try:
+                self.add_command(ep.load(), ep.name)
+            except ImportError as e:  # a stage not installed: its command is absent, say why on use
+                @click.command(ep.name, help=f"(unavailable: {e})")
+                def _missing(_e=e):
+                    raise click.ClickException(f"command unavailable: {_e}")
+                self.add_command(_missing, ep.name)
+
+
+@click.group(cls=_Group)
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=_default_config,
+              help="pipeline config (default: ./pipeline.yaml if present, else built-in defaults)")
+@_set_option
+@click.pass_context
+def main(ctx, config_path, overrides):
+    """NeurOCS: neural NOCS supervision for monocular 3D car localization."""
+    ctx.obj = _Ctx(config_path, overrides)
+
+
+@main.command()
+@click.option("--stages", default="all", show_default=True, help="all | 1 | 2-4 | 1,3")
+@click.option("--force", is_flag=True, help="re-run the named stages even if fresh")
+@_set_option
+@click.pass_obj
+def run(obj: _Ctx, stages, force, overrides):
+    """Run the pipeline: skip fresh stages, run stale or missing ones."""
+    from neurocs.pipeline import PipelineError, run_pipeline
+    cfg = obj.load(overrides)
+    try:
+        records = run_pipeline(cfg, stages, force=force)
+    except PipelineError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo("\nsummary:")
+    for r in records:
+        state = f"ran in {r.seconds:.1f} s" if r.ran else "fresh (skipped)"
+        click.echo(f"  {r.name:16s} {r.key}  {state}  {r.path}")
+    try:
+        from neurocs.report import write_report
+    except ImportError:
+        return
+    if any(r.name == "stage4_localize" for r in records):
+        path = write_report(cfg, records)
+        click.echo(f"report: {path}")
+
+
+@main.command()
+@_set_option
+@click.pass_obj
+def status(obj: _Ctx, overrides):
+    """Show each stage as fresh, stale, partial or missing."""
+    from neurocs.pipeline import PipelineError, pipeline_status
+    cfg = obj.load(overrides)
+    try:
+        rows = pipeline_status(cfg)
+    except PipelineError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"run {cfg.run.name!r} in {cfg.run.runs_dir}")
+    for s in rows:
+        click.echo(f"  {s.name:16s} {s.key}  {s.state:8s} {s.created}  {s.detail}")
+
+
+@main.command()
+@click.option("--docs", is_flag=True, help="list every field with its default and documentation")
+@_set_option
+@click.pass_obj
+def config(obj: _Ctx, docs, overrides):
+    """Print the resolved configuration (YAML)."""
+    cfg = obj.load(overrides)
+    if docs:
+        for key, default, doc in describe_fields(PipelineConfig):
+            click.echo(f"{key:36s} {default:24s} {doc}" if default else f"\n[{key}] {doc}")
+        return
+    click.echo(dump_config(cfg), nl=False)
+
+
+@main.command("eval")
+@click.option("--labels", "label_dir", required=True, type=click.Path(exists=True, file_okay=False), help="label_2 folder")
+@click.option("--results", "result_dir", required=True, type=click.Path(exists=True, file_okay=False), help="result files folder")
+@click.option("--split", "split_file", type=click.Path(exists=True, dir_okay=False), help="ImageSets file of frame ids (default: all label files)")
+@click.option("--json", "json_file", type=click.Path(dir_okay=False), help="write the AP figures as JSON")
+@click.option("--pr", "pr_png", type=click.Path(dir_okay=False), help="draw PR curves into this PNG")
+@click.option("--protocol", type=click.Choice(["python", "devkit"]), default="python", show_default=True)
+@click.option("--class", "current_class", default="Car", show_default=True)
+def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, current_class):
+    """KITTI AP40 / AP11 (2D, BEV, 3D, AOS) of result files against labels, on the CPU."""
+    from neurocs import evaluation
+    from neurocs.kitti import KittiFormatError, read_split
+    try:
+        ids = read_split(split_file) if split_file else None
+        res = evaluation.evaluate_dirs(label_dir, result_dir, ids, current_class=current_class, protocol=protocol)
+    except KittiFormatError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(evaluation.format_table(res))
+    if json_file:
+        Path(json_file).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_file).write_text(json.dumps(res.to_json(), indent=2))
+    if pr_png:
+        evaluation.plot_pr_curves(res, pr_png)
+
+
+@main.command()
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="folder of the new world")
+@click.option("--frames", type=int, default=None, help="number of frames (default: synth.frames of the config)")
+@click.option("--seed", type=int, default=None, help="seed (default: synth.seed of the config)")
+@click.option("--preview", is_flag=True, help="write preview.png with boxes, masks and Lidar drawn on frames")
+@_set_option
+@click.pass_obj
+def synth(obj: _Ctx, out_dir, frames, seed, preview, overrides):
+    """Generate the synthetic KITTI-format world (and its simulated base detector)."""
+    import dataclasses
+    from neurocs.synth import generate_world, write_preview
+    cfg = obj.load(overrides).synth
+    changes = {k: v for k, v in (("frames", frames), ("seed", seed)) if v is not None}
+    cfg = dataclasses.replace(cfg, **changes)
+    out = Path(out_dir)
+    if (out / "world.json").exists():
+        raise click.ClickException(f"{out} already holds a world (world.json exists); choose another --out")
+    generate_world(cfg, out, progress=True)
+    if preview:
+        from neurocs.kitti import read_split
+        ids = read_split(out / "ImageSets" / "train.txt")[:4]
+        write_preview(out, out / "preview.png", ids)
+        click.echo(f"preview: {out / 'preview.png'}")
+    click.echo(f"world written to {out}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Typed configuration: one frozen dataclass per stage, composed into :class:`PipelineConfig`.
+
+Loaded from YAML with ``yaml.safe_load``; unknown keys are an error naming the key path; fields whose
+metadata says ``path=True`` are resolved against the config file's folder; ``--set a.b=value`` style
+overrides are parsed as YAML scalars. Every field is documented by a one-line comment
+after it in its dataclass (read back from the source by :func:`describe_fields` for
+``neurocs-pipeline config --docs``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from neurocs.configs.run import DatasetConfig, RunConfig
+from neurocs.configs.stage1 import Stage1Config
+from neurocs.configs.stage2 import Stage2Config
+from neurocs.configs.stage3 import Stage3Config
+from neurocs.configs.stage4 import Stage4Config
+from neurocs.configs.synth import SynthConfig
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is wrong. The message names the key path (and the file)."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    run: RunConfig = field(default_factory=RunConfig, metadata={"doc": "run name, folders, device, seed"})
+    dataset: DatasetConfig = field(default_factory=DatasetConfig, metadata={"doc": "which data the pipeline reads"})
+    synth: SynthConfig = field(default_factory=SynthConfig, metadata={"doc": "the embedded synthetic world (dataset.kind = synthetic)"})
+    stage1: Stage1Config = field(default_factory=Stage1Config, metadata={"doc": "stage 1: the deformable latent-grid NeRF"})
+    stage2: Stage2Config = field(default_factory=Stage2Config, metadata={"doc": "stage 2: NOCS pseudo labels in HDF5"})
+    stage3: Stage3Config = field(default_factory=Stage3Config, metadata={"doc": "stage 3: the crop NOCS student"})
+    stage4: Stage4Config = field(default_factory=Stage4Config, metadata={"doc": "stage 4: PnP, score, fusion, results"})
+
+
+def _type_hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, tp: Any, keypath: str, base_dir: Path | None, is_path: bool) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errs = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, keypath, base_dir, is_path)
+            except ConfigError as e:
+                errs.append(str(e))
+        raise ConfigError(errs[0] if errs else f"{keypath}: bad value {value!r}")
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{keypath}: {value!r} is not one of {list(args)}")
+        return value
+    if is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{keypath}: expected a mapping, got {type(value).__name__}")
+        return build_dataclass(tp, value, keypath, base_dir)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{keypath}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{keypath}[{i}]", base_dir, False) for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{keypath}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{keypath}[{i}]", base_dir, False) for i, (v, a) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{keypath}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{keypath}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{keypath}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{keypath}: expected a string, got {value!r}")
+        if is_path and base_dir is not None and value and not Path(value).expanduser().is_absolute():
+            return str((base_dir / Path(value).expanduser()).resolve())
+        return value
+    if tp is Any:
+        return value
+    raise ConfigError(f"{keypath}: unsupported field type {tp!r}")
+
+
+def build_dataclass(cls, data: dict, keypath: str = "", base_dir: Path | None = None):
+    """Build a frozen dataclass from a mapping; missing keys take defaults, unknown keys are errors."""
+    hints = _type_hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    for k in data:
+        if k not in known:
+            where = f"{keypath}.{k}" if keypath else k
+            raise ConfigError(f"unknown key '{where}' (known keys of {keypath or 'the top level'}: {', '.join(known)})")
+    kwargs = {}
+    for name, f in known.items():
+        kp = f"{keypath}.{name}" if keypath else name
+        if name in data:
+            kwargs[name] = _coerce(data[name], hints[name], kp, base_dir, bool(f.metadata.get("path")))
+        elif bool(f.metadata.get("path")) and base_dir is not None:
+            default = f.default if f.default is not dataclasses.MISSING else None
+            if isinstance(default, str):
+                kwargs[name] = _coerce(default, hints[name], kp, base_dir, True)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{keypath or 'config'}: {e}") from None
+
+
+def to_plain(obj) -> Any:
+    """Dataclass -> plain dicts/lists (YAML/JSON-safe)."""
+    if is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    return obj
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected KEY.PATH=VALUE")
+    key, val = text.split("=", 1)
+    try:
+        parsed = yaml.safe_load(val) if val != "" else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: value is not valid YAML: {e}") from None
+    return key.strip().split("."), parsed
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    data = json.loads(json.dumps(data))  # deep copy of plain data
+    for ov in overrides:
+        keys, val = parse_override(ov)
+        d = data
+        for k in keys[:-1]:
+            nxt = d.setdefault(k, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"override {ov!r}: '{k}' is not a section")
+            d = nxt
+        d[keys[-1]] = val
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
+    """Load ``pipeline.yaml`` (or defaults when path is None) with ``a.b=value`` overrides."""
+    data: dict = {}
+    base_dir = Path.cwd()
+    if path is not None:
+        path = Path(path)
+        if not path.exists():
+            raise ConfigError(f"{path}: config file not found")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: top level must be a mapping")
+        base_dir = path.resolve().parent
+    data = apply_overrides(data, list(overrides))
+    try:
+        return build_dataclass(PipelineConfig, data, "", base_dir)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}" if path else str(e)) from None
+
+
+def dump_config(cfg) -> str:
+    return yaml.safe_dump(to_plain(cfg), sort_keys=False)
+
+
+def config_hash(*parts: Any) -> str:
+    """Stable short hash of plain data (dataclasses are converted)."""
+    blob = json.dumps([to_plain(p) for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def field_comments(cls) -> dict[str, str]:
+    """The trailing ``# comment`` of each field line of a dataclass's source (the field's doc)."""
+    import inspect
+    import re
+    try:
+        src = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    out = {}
+    for line in src.splitlines():
+        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.*)$", line)
+        if m:
+            out.setdefault(m.group(1), m.group(2).strip())
+    return out
+
+
+def describe_fields(cls, prefix: str = "") -> list[tuple[str, str, str]]:
+    """(key path, default, doc) for every field, recursively."""
+    out = []
+    hints = _type_hints(cls)
+    docs = field_comments(cls)
+    for f in fields(cls):
+        kp = f"{prefix}.{f.name}" if prefix else f.name
+        tp = hints[f.name]
+        if is_dataclass(tp):
+            out.append((kp, "", f.metadata.get("doc", docs.get(f.name, ""))))
+            out.extend(describe_fields(tp, kp))
+        else:
+            if f.default is not dataclasses.MISSING:
+                d = f.default
+            elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+                d = f.default_factory()  # type: ignore[misc]
+            else:
+                d = None
+            out.append((kp, repr(d), f.metadata.get("doc", docs.get(f.name, ""))))
+    return out

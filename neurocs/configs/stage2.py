@@ -1,0 +1,15 @@
+"""Stage 2 configuration: NOCS pseudo ground truth rendered into HDF5."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    splits: tuple[str, ...] = ("train", "val")  # splits to label: "train" (for stage 3) and, for analysis, "val"
+    max_side: int = 96  # label maps are rendered over the crop window at most this many pixels on the longer side
+    box_enlarge: float = 1.1  # crop window = the 2D box enlarged by this factor
+    n_samples: int = 64  # samples per ray when rendering labels
+    batch_instances: int = 32  # instances rendered per batch
+    compression_level: int = 4  # gzip level of the HDF5 datasets
+    panels: int = 6  # instances drawn in the PNG quality panel

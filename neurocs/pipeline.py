@@ -1,0 +1,256 @@
+"""The cached pipeline frame: stages, their keys, and running what is stale.
+
+A stage is a :class:`StageSpec` (found through the ``neurocs.stages`` entry points, so the core imports
+no stage). Its key hashes its own config section, the keys of the artifacts it reads and the dataset's
+identity; an unchanged stage is skipped, a changed one re-runs together with everything downstream.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import resource
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable
+
+from neurocs.cache import ArtifactRef, ArtifactStore
+from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
+
+STAGE_ORDER = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
+
+
+class PipelineError(RuntimeError):
+    """A stage cannot run (missing input, unknown stage, ...). The message says what to do."""
+
+
+@dataclass(frozen=True)
+class DataSource:
+    """Where the stages read data: a KITTI-layout root (synthetic or real) and base-detector results."""
+    root: Path              # holds training/{image_2,label_2,calib,...} and ImageSets/
+    detections: Path        # holds <split>/NNNNNN.txt result files
+    identity: str           # hash that names this data for the cache
+    synthetic: bool         # True: <root>/exact/ holds the exact NOCS of the synthetic world
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage's ``run`` receives."""
+    cfg: PipelineConfig                 # the whole resolved config (read-only)
+    section: Any                        # the stage's own config section
+    data: DataSource
+    inputs: dict[str, Path]             # upstream stage name -> its published artifact folder
+    work_dir: Path                      # write outputs (and resumable checkpoints) here
+    key: str                            # this artifact's key
+    device: str                         # "cpu" or "cuda"
+    progress: bool                      # show progress bars
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str                                           # e.g. "stage1_shape"
+    number: int                                         # 1..4
+    section: str                                        # config section, e.g. "stage1"
+    inputs: Callable[[PipelineConfig], tuple[str, ...]]  # names of upstream stages it reads, given the config
+    run: Callable[[StageContext], dict]                 # does the work; returns JSON-able metrics
+    title: str = ""
+
+
+def discover_stages() -> dict[str, StageSpec]:
+    """Stages registered under the ``neurocs.stages`` entry point group, by name."""
+    out: dict[str, StageSpec] = {}
+    for ep in metadata.entry_points(group="neurocs.stages"):
+        try:
+            spec = ep.load()
+        except ImportError as e:
+            raise PipelineError(f"stage {ep.name} cannot be loaded ({ep.value}): {e}") from e
+        out[spec.name] = spec
+    return dict(sorted(out.items(), key=lambda kv: kv[1].number))
+
+
+def parse_stage_selection(text: str, stages: dict[str, StageSpec]) -> list[str]:
+    """'all' | '1' | '2-4' | '1,3' | stage names -> stage names in pipeline order."""
+    by_num = {s.number: n for n, s in stages.items()}
+    text = text.strip()
+    if text == "all":
+        return list(stages)
+    chosen: set[str] = set()
+    for part in text.split(","):
+        part = part.strip()
+        if part in stages:
+            chosen.add(part)
+            continue
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                nums = range(a, b + 1)
+            else:
+                nums = [int(part)]
+        except ValueError:
+            raise PipelineError(f"--stages {text!r}: cannot read {part!r} (use all, 1, 2-4, 1,3)") from None
+        for n in nums:
+            if n not in by_num:
+                raise PipelineError(f"--stages {text!r}: there is no stage {n} (stages: {sorted(by_num)})")
+            chosen.add(by_num[n])
+    return [n for n in stages if n in chosen]
+
+
+def resolve_device(name: str) -> str:
+    import torch
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise PipelineError("run.device = cuda but torch.cuda.is_available() is False")
+    return name
+
+
+def kitti_identity(root: Path, cfg: PipelineConfig) -> str:
+    """Identity of a real KITTI root: its path, the split files' contents and the dataset section."""
+    h = hashlib.sha256(str(root.resolve()).encode())
+    for split in (cfg.dataset.train_split, cfg.dataset.val_split):
+        f = root / "ImageSets" / f"{split}.txt"
+        h.update(f.read_bytes() if f.exists() else b"-")
+    h.update(json.dumps(to_plain(cfg.dataset), sort_keys=True).encode())
+    return h.hexdigest()[:12]
+
+
+def prepare_data(cfg: PipelineConfig, generate: bool = True, progress: bool = True) -> DataSource:
+    """Resolve the data; for the synthetic world, generate it when it does not exist yet."""
+    ds = cfg.dataset
+    if ds.kind == "synthetic":
+        from neurocs.synth import generate_world, world_identity
+        ident = world_identity(cfg.synth)
+        root = Path(ds.root) / ident
+        if not (root / "world.json").is_file():
+            if not generate:
+                raise PipelineError(f"synthetic world {root} does not exist yet (neurocs-pipeline run or synth creates it)")
+            print(f"[data] generating the synthetic world {root} ({cfg.synth.frames} frames)", file=sys.stderr)
+            generate_world(cfg.synth, root, progress=progress)
+        det = Path(ds.detections) if ds.detections else root / "detections"
+        return DataSource(root=root, detections=det, identity=ident, synthetic=True)
+    root = Path(ds.root)
+    if not (root / "training").is_dir():
+        raise PipelineError(f"dataset.root = {root}: no training/ folder (expected a KITTI object root)")
+    det = Path(ds.detections) if ds.detections else root / "detections"
+    return DataSource(root=root, detections=det, identity=kitti_identity(root, cfg), synthetic=False)
+
+
+def stage_keys(cfg: PipelineConfig, stages: dict[str, StageSpec], ident: str) -> dict[str, str]:
+    """Key of every stage: hash(stage name, its section, the keys of its inputs, the data, run.seed)."""
+    keys: dict[str, str] = {}
+    for name, spec in stages.items():
+        ins = spec.inputs(cfg)
+        for i in ins:
+            if i not in keys:
+                raise PipelineError(f"stage {name} reads {i}, which is not an earlier stage")
+        keys[name] = config_hash(name, getattr(cfg, spec.section), {i: keys[i] for i in ins},
+                                 ident, cfg.dataset, cfg.run.seed)
+    return keys
+
+
+@dataclass
+class StageStatus:
+    name: str
+    key: str
+    state: str          # fresh | stale | missing | partial
+    created: str = ""
+    detail: str = ""
+
+
+def data_identity(cfg: PipelineConfig) -> str:
+    """The dataset identity without generating anything."""
+    if cfg.dataset.kind == "synthetic":
+        from neurocs.synth import world_identity
+        return world_identity(cfg.synth)
+    return kitti_identity(Path(cfg.dataset.root), cfg)
+
+
+def pipeline_status(cfg: PipelineConfig, stages: dict[str, StageSpec] | None = None,
+                    identity: str | None = None) -> list[StageStatus]:
+    stages = stages if stages is not None else discover_stages()
+    ident = identity or data_identity(cfg)
+    keys = stage_keys(cfg, stages, ident)
+    store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
+    out = []
+    for name in stages:
+        ref = store.ref(name, keys[name])
+        if ref.is_complete():
+            out.append(StageStatus(name, keys[name], "fresh", ref.manifest().get("created", "")))
+        elif ref.partial.exists():
+            out.append(StageStatus(name, keys[name], "partial", detail="interrupted run; `run` resumes it"))
+        else:
+            older = store.other_versions(name, keys[name])
+            if older:
+                m = older[-1].manifest()
+                out.append(StageStatus(name, keys[name], "stale", m.get("created", ""),
+                                       f"config or inputs changed since {older[-1].key}"))
+            else:
+                out.append(StageStatus(name, keys[name], "missing"))
+    return out
+
+
+@dataclass
+class StageRunRecord:
+    name: str
+    key: str
+    ran: bool
+    seconds: float = 0.0
+    metrics: dict = field(default_factory=dict)
+    path: Path | None = None
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident memory of this process so far (ru_maxrss is in KiB on Linux)."""
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = False,
+                 stages: dict[str, StageSpec] | None = None, data: DataSource | None = None,
+                 log: Callable[[str], None] | None = None) -> list[StageRunRecord]:
+    """Run the selected stages in order: skip fresh ones (unless force), run stale/missing ones.
+
+    A selected stage whose inputs are neither published nor selected raises a PipelineError naming the
+    upstream stage to run."""
+    import torch
+
+    log = log or (lambda s: print(s, file=sys.stderr))
+    stages = stages if stages is not None else discover_stages()
+    chosen = parse_stage_selection(selection, stages)
+    if cfg.run.num_threads > 0:
+        torch.set_num_threads(cfg.run.num_threads)
+    device = resolve_device(cfg.run.device)
+    data = data or prepare_data(cfg, progress=cfg.run.progress)
+    keys = stage_keys(cfg, stages, data.identity)
+    store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
+    records: list[StageRunRecord] = []
+    for name in chosen:
+        spec = stages[name]
+        ref = store.ref(name, keys[name])
+        if ref.is_complete() and not force:
+            log(f"[{name}] fresh ({ref.key}), skipped")
+            records.append(StageRunRecord(name, ref.key, False, metrics=ref.manifest().get("metrics", {}), path=ref.path))
+            continue
+        inputs: dict[str, Path] = {}
+        for up in spec.inputs(cfg):
+            up_ref = store.ref(up, keys[up])
+            if not up_ref.is_complete():
+                num = stages[up].number
+                raise PipelineError(f"{name} needs {up} (key {up_ref.key}), which is missing or stale: "
+                                    f"run `neurocs-pipeline run --stages {num}` first (or --stages {num}-{spec.number})")
+            inputs[up] = up_ref.path
+        work = store.begin(ref, force=force)
+        log(f"[{name}] running ({ref.key}) on {device}")
+        t0 = time.time()
+        metrics = spec.run(StageContext(cfg=cfg, section=getattr(cfg, spec.section), data=data, inputs=inputs,
+                                        work_dir=work, key=ref.key, device=device, progress=cfg.run.progress))
+        seconds = time.time() - t0
+        manifest = {"stage": name, "key": ref.key, "inputs": {u: keys[u] for u in inputs},
+                    "data_identity": data.identity, "seconds": round(seconds, 3),
+                    "peak_rss_bytes": peak_rss_bytes(), "device": device, "metrics": metrics or {}}
+        store.publish(ref, manifest, dump_config({spec.section: to_plain(getattr(cfg, spec.section)),
+                                                  "dataset": to_plain(cfg.dataset), "data_identity": data.identity}))
+        log(f"[{name}] done in {seconds:.1f} s -> {ref.path}")
+        records.append(StageRunRecord(name, ref.key, True, seconds, metrics or {}, ref.path))
+    return records

@@ -1,0 +1,37 @@
+# The default run: the embedded synthetic KITTI-format world, sized for a 2-core CPU.
+# Every key is documented in `neurocs-pipeline config --docs`; override any with --set KEY=VALUE.
+run:
+  name: synthetic
+  runs_dir: runs            # relative paths resolve against this file's folder
+  device: auto              # CUDA when present, else CPU
+  seed: 0
+  num_threads: 2
+
+dataset:
+  kind: synthetic           # generated on first use under <root>/<identity>/
+  root: data/synthetic
+  train_split: train
+  val_split: val
+
+synth:
+  frames: 200
+  seed: 0
+
+stage1:
+  variant: M                # M | ML | MC | MLC
+  num_bases: 16             # paper: 64 (configs/kitti.yaml)
+  levels: [8, 16, 32]
+  steps: 1200
+
+stage2:
+  splits: [train, val]
+
+stage3:
+  backbone: resnet18        # paper: resnet50 (configs/kitti.yaml)
+  crop_size: 64
+  epochs: 12
+
+stage4:
+  nocs_source: student
+  fusion: true
+  splits: [val]
