@@ -33,7 +33,7 @@ stage1:
 
 stage2:
   splits: [train, val]
-  max_side: 128
+  map_size: 128
   n_samples: 96
 
 stage3:

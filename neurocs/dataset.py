@@ -104,6 +104,23 @@ def crop_resize(arr: np.ndarray, window, size: tuple[int, int], nearest: bool = 
     return out
 
 
+def resample_map(arr: np.ndarray, map_window, target_window, size: tuple[int, int], nearest: bool = False,
+                 fill=0) -> np.ndarray:
+    """Resample a map that covers ``map_window`` of the image (stretched to arr's h x w, as written by
+    :func:`crop_resize`) onto ``target_window`` at ``size`` (h, w) — the same transform as cropping the
+    image itself with ``crop_resize(image, target_window, size)``. Used for label maps from HDF5."""
+    mh, mw = arr.shape[:2]
+    mx0, my0, mx1, my1 = [float(v) for v in map_window]
+    sx, sy = mw / (mx1 - mx0), mh / (my1 - my0)
+    # windows are in pixel-edge coordinates (pixel k spans [k, k + 1]); image edge U -> map edge (U - mx0) * sx
+    tx0, ty0, tx1, ty1 = [float(v) for v in target_window]
+    a = (tx0 - mx0) * sx
+    b = (ty0 - my0) * sy
+    w_ = (tx1 - tx0) * sx
+    h_ = (ty1 - ty0) * sy
+    return crop_resize(arr, (a, b, a + w_, b + h_), size, nearest=nearest, fill=fill)
+
+
 def crop_pixel_centres(window, size: tuple[int, int]) -> np.ndarray:
     """Image coordinates (u, v) of the output pixel centres of :func:`crop_resize`. -> [h, w, 2].
 

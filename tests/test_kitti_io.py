@@ -109,7 +109,7 @@ def test_crop_resize_pixel_centres():
     win = (2, 3, 6, 7)
     out = crop_resize(img, win, (4, 4))
     uv = crop_pixel_centres(win, (4, 4))
-    assert np.allclose(out, 10 * uv[..., 1] + uv[..., 0])
+    assert np.allclose(out, 10 * uv[..., 1] + uv[..., 0], atol=0.35)  # cv2 samples on a 1/32 px lattice
     x0, y0, x1, y1 = crop_window([10, 20, 30, 60], 1.5)
     assert (x0, y0, x1, y1) == (5, 10, 35, 70)
 
@@ -187,3 +187,16 @@ def test_fixture_dataset_frames_and_instances(kitti_fixture, tmp_path):
     # Lidar points inside the box project into (about) its 2D box
     u, vv = v.lidar_uv[:, 0], v.lidar_uv[:, 1]
     assert (u >= v.bbox[0] - 3).all() and (u <= v.bbox[2] + 3).all() and (vv >= v.bbox[1] - 3).all()
+
+
+def test_resample_map_matches_direct_crop():
+    from neurocs.dataset import resample_map
+    yy, xx = np.mgrid[0:100, 0:120].astype(np.float32)
+    img = np.stack([xx, yy], -1)                                 # value = image coordinates
+    map_win = (20, 10, 84, 74)
+    label_map = crop_resize(img, map_win, (32, 48))             # label map over map_win, stretched
+    target = (30, 20, 62, 52)                                   # a jittered crop inside map_win
+    direct = crop_resize(img, target, (16, 16))
+    via_map = resample_map(label_map, map_win, target, (16, 16))
+    # cv2.warpAffine quantizes sample positions to 1/32 px, so both paths agree to ~0.03 px
+    assert np.abs(direct - via_map).max() < 0.05

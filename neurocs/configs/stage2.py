@@ -7,7 +7,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Stage2Config:
     splits: tuple[str, ...] = ("train", "val")  # splits to label: "train" (for stage 3) and, for analysis, "val"
-    max_side: int = 96  # label maps are rendered over the crop window at most this many pixels on the longer side
+    map_size: int = 64  # label maps are rendered at map_size x map_size over the crop window (stretched, like the student crops)
     box_enlarge: float = 1.1  # crop window = the 2D box enlarged by this factor
     n_samples: int = 64  # samples per ray when rendering labels
     batch_instances: int = 32  # instances rendered per batch
