@@ -1,0 +1,141 @@
+"""The label HDF5 schema (DESIGN.md §4): NOCS pseudo ground truth, one file per split.
+
+Owned by the core so that stage 2 writes and stage 3 reads it without importing each other.
+
+File ``labels_<split>.h5`` — fixed-size arrays indexed by instance ``i`` (N instances), maps of
+``S x S`` pixels covering the crop ``window`` of the image (stretched; see
+``neurocs.dataset.crop_resize`` / ``resample_map``):
+
+====================  ======================  =============================================
+dataset               dtype, shape            meaning
+====================  ======================  =============================================
+frame_id              S6 [N]                  KITTI frame id
+row                   int32 [N]               label row in label_2 (instance id = row + 1)
+window                int32 [N, 4]            x0 y0 x1 y1 (exclusive) in image pixels
+box                   float64 [N, 7]          h w l x y z ry (label order, bottom centre)
+bbox                  float64 [N, 4]          label 2D box x1 y1 x2 y2
+truncated, occluded   float32 / int8 [N]      from the label
+difficulty            int8 [N]                0 easy, 1 moderate, 2 hard, -1 none
+P2                    float64 [N, 3, 4]       projection of image 2
+nocs                  float16 [N, S, S, 3]    rendered NOCS in [-0.5, 0.5]
+occupancy             float16 [N, S, S]       rendered accumulated opacity in [0, 1]
+mask                  uint8 [N, S, S]         GT visible mask (1 = this instance)
+rgb                   uint8 [N, S, S, 3]      rendered colour
+done                  bool [N]                instance rendered and written (resumable runs)
+====================  ======================  =============================================
+
+Attributes: ``schema_version`` (= :data:`SCHEMA_VERSION`), ``split``, ``map_size``, ``stage1_key``,
+``config`` (YAML text of the stage-2 section), ``complete`` (True only once every instance is done).
+Maps are chunked one instance per chunk and gzip-compressed, so random instance reads are cheap.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+SCHEMA_VERSION = 1
+MAP_DATASETS = ("nocs", "occupancy", "mask", "rgb")
+
+
+class LabelFileError(RuntimeError):
+    """A label file is missing, truncated, incomplete or of another schema. The message names it."""
+
+
+@dataclass
+class LabelInstance:
+    frame_id: str
+    row: int
+    window: np.ndarray      # [4] int
+    box: np.ndarray         # [7] h w l x y z ry
+    bbox: np.ndarray        # [4]
+    truncated: float
+    occluded: int
+    difficulty: int
+    P2: np.ndarray          # [3, 4]
+    nocs: np.ndarray        # [S, S, 3] float32
+    occupancy: np.ndarray   # [S, S] float32
+    mask: np.ndarray        # [S, S] bool
+    rgb: np.ndarray         # [S, S, 3] uint8
+
+
+def create_label_file(path: str | Path, n: int, map_size: int, split: str, stage1_key: str, config_yaml: str,
+                      compression_level: int = 4) -> h5py.File:
+    """Create an (incomplete) label file for n instances; the caller fills it and calls :func:`mark_complete`."""
+    S = int(map_size)
+    f = h5py.File(path, "w")
+    f.attrs.update(schema_version=SCHEMA_VERSION, split=split, map_size=S, stage1_key=stage1_key,
+                   config=config_yaml, complete=False, num_instances=n)
+    gz = dict(compression="gzip", compression_opts=compression_level)
+    f.create_dataset("frame_id", (n,), dtype="S6")
+    f.create_dataset("row", (n,), dtype=np.int32)
+    f.create_dataset("window", (n, 4), dtype=np.int32)
+    f.create_dataset("box", (n, 7), dtype=np.float64)
+    f.create_dataset("bbox", (n, 4), dtype=np.float64)
+    f.create_dataset("truncated", (n,), dtype=np.float32)
+    f.create_dataset("occluded", (n,), dtype=np.int8)
+    f.create_dataset("difficulty", (n,), dtype=np.int8)
+    f.create_dataset("P2", (n, 3, 4), dtype=np.float64)
+    c = max(n, 1)  # chunk length of the done flags
+    f.create_dataset("nocs", (n, S, S, 3), dtype=np.float16, chunks=(1, S, S, 3) if n else None, **(gz if n else {}))
+    f.create_dataset("occupancy", (n, S, S), dtype=np.float16, chunks=(1, S, S) if n else None, **(gz if n else {}))
+    f.create_dataset("mask", (n, S, S), dtype=np.uint8, chunks=(1, S, S) if n else None, **(gz if n else {}))
+    f.create_dataset("rgb", (n, S, S, 3), dtype=np.uint8, chunks=(1, S, S, 3) if n else None, **(gz if n else {}))
+    f.create_dataset("done", (n,), dtype=bool, chunks=(min(c, 4096),) if n else None)
+    return f
+
+
+def mark_complete(f: h5py.File) -> None:
+    done = f["done"][...]
+    if not done.all():
+        raise LabelFileError(f"{f.filename}: {int((~done).sum())} of {len(done)} instances not rendered")
+    f.attrs["complete"] = True
+    f.flush()
+
+
+def open_label_file(path: str | Path, require_complete: bool = True) -> h5py.File:
+    """Open and validate a label file: readable, this schema version, every dataset present, complete."""
+    path = Path(path)
+    if not path.exists():
+        raise LabelFileError(f"{path}: label file not found")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise LabelFileError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {e}") from None
+    try:
+        ver = f.attrs.get("schema_version")
+        if ver is None or int(ver) != SCHEMA_VERSION:
+            raise LabelFileError(f"{path}: schema version {ver!r}, this code reads version {SCHEMA_VERSION}; "
+                                 "re-run stage 2 (neurocs-pipeline run --stages 2 --force)")
+        need = ("frame_id", "row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2", "done") + MAP_DATASETS
+        missing = [k for k in need if k not in f]
+        if missing:
+            raise LabelFileError(f"{path}: missing datasets {missing}")
+        n = len(f["row"])
+        bad = [k for k in need if f[k].shape[0] != n]
+        if bad:
+            raise LabelFileError(f"{path}: datasets {bad} do not have {n} rows")
+        if require_complete and not bool(f.attrs.get("complete", False)):
+            raise LabelFileError(f"{path}: incomplete label file (stage 2 was interrupted); re-run stage 2")
+    except LabelFileError:
+        f.close()
+        raise
+    return f
+
+
+def read_instance(f: h5py.File, i: int) -> LabelInstance:
+    b = f["box"][i]
+    return LabelInstance(
+        frame_id=f["frame_id"][i].decode(), row=int(f["row"][i]), window=f["window"][i], box=b, bbox=f["bbox"][i],
+        truncated=float(f["truncated"][i]), occluded=int(f["occluded"][i]), difficulty=int(f["difficulty"][i]),
+        P2=f["P2"][i], nocs=f["nocs"][i].astype(np.float32), occupancy=f["occupancy"][i].astype(np.float32),
+        mask=f["mask"][i].astype(bool), rgb=f["rgb"][i])
+
+
+def read_index(f: h5py.File) -> dict[str, np.ndarray]:
+    """The small per-instance arrays (everything but the maps) in memory."""
+    out = {k: f[k][...] for k in ("row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2", "done")}
+    out["frame_id"] = np.array([x.decode() for x in f["frame_id"][...]])
+    return out
