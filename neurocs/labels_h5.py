@@ -107,7 +107,7 @@ def open_label_file(path: str | Path, require_complete: bool = True) -> h5py.Fil
     try:
         ver = f.attrs.get("schema_version")
         if ver is None or int(ver) != SCHEMA_VERSION:
-            raise LabelFileError(f"{path}: schema version {ver!r}, this code reads version {SCHEMA_VERSION}; "
+            raise LabelFileError(f"{path}: schema version {ver if ver is None else int(ver)}, this code reads version {SCHEMA_VERSION}; "
                                  "re-run stage 2 (neurocs-pipeline run --stages 2 --force)")
         need = ("frame_id", "row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2", "done") + MAP_DATASETS
         missing = [k for k in need if k not in f]
