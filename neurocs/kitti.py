@@ -428,3 +428,23 @@ def write_kins_json(path, frames: list[dict]) -> None:
             aid += 1
     data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
     atomic_write_text(path, json.dumps(data, separators=(",", ":")))
+
+
+def sanitize_detections(dets: Labels, path) -> tuple[Labels, list[str]]:
+    """Drop detections a localizer cannot use, with one reason per dropped row (naming file and line).
+
+    Dropped: a non-positive size, a box at or behind the camera (z <= 0.1 m), an empty or inverted 2D box."""
+    keep, reasons = [], []
+    for i in range(len(dets)):
+        why = None
+        if (dets.dims[i] <= 0).any():
+            why = f"zero or negative size h w l = {dets.dims[i].tolist()}"
+        elif dets.loc[i, 2] <= 0.1:
+            why = f"behind or at the camera (z = {dets.loc[i, 2]:.2f} m)"
+        elif dets.bbox[i, 2] <= dets.bbox[i, 0] or dets.bbox[i, 3] <= dets.bbox[i, 1]:
+            why = f"empty 2D box {dets.bbox[i].tolist()}"
+        if why:
+            reasons.append(f"{path}:{i + 1}: {why}")
+        else:
+            keep.append(i)
+    return dets.subset(np.array(keep, dtype=np.int64)), reasons
