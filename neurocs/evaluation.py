@@ -465,7 +465,7 @@ def evaluate(gt: dict, dt: dict, current_class: str = "Car", protocol: str = "py
     cache = {}
     jobs = [(g, m, d) for d in range(3) for g in GROUPS for m in METRICS]
     masks = {d: _ignore_masks(G, D, cls, d, protocol) for d in range(3)}
-    for g, m, d in tqdm(jobs, desc="KITTI eval", leave=False, disable=len(frames) < 500):
+    for g, m, d in tqdm(jobs, desc="KITTI eval", leave=False, disable=True if len(frames) < 500 else None):
         ig_gt, ig_dt, nvalid = masks[d]
         num_valid[DIFFICULTIES[d]] = nvalid
         mo = overlaps[g][m]
@@ -525,7 +525,7 @@ def evaluate_dirs(label_dir, result_dir, frame_ids: list[str] | None = None, cur
         if not frame_ids:
             raise KittiFormatError(f"{label_dir}: no label files (*.txt)")
     gt, dt, missing = {}, {}, 0
-    for fid in tqdm(frame_ids, desc="reading labels", leave=False, disable=len(frame_ids) < 500):
+    for fid in tqdm(frame_ids, desc="reading labels", leave=False, disable=True if len(frame_ids) < 500 else None):
         gt[fid] = read_label(label_dir / f"{fid}.txt", result=False)
         rp = result_dir / f"{fid}.txt"
         if rp.exists():

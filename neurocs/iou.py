@@ -73,42 +73,51 @@ def _all_corners(boxes):
 
 
 @njit(cache=True)
-def _clip_area(pa, pb, buf_a, buf_b, dist):
-    """Area of the intersection of two CCW convex quadrilaterals pa, pb [4, 2] (Sutherland-Hodgman)."""
+def _clip_area(ca, i, cb, j, buf_a, buf_b):
+    """Area of the intersection of the CCW convex quadrilaterals ca[i] and cb[j] [4, 2] (Sutherland-Hodgman:
+    clip ca[i] by the four half-planes of cb[j]; a vertex on an edge line counts as inside)."""
     n = 4
     for k in range(4):
-        buf_a[k, 0] = pa[k, 0]
-        buf_a[k, 1] = pa[k, 1]
+        buf_a[k, 0] = ca[i, k, 0]
+        buf_a[k, 1] = ca[i, k, 1]
     src = buf_a
     dst = buf_b
     for e in range(4):
-        px = pb[e, 0]
-        pz = pb[e, 1]
-        ex = pb[(e + 1) % 4, 0] - px
-        ez = pb[(e + 1) % 4, 1] - pz
-        # signed distance (times |e|) of every vertex: >= 0 is inside (left of a CCW edge)
-        for i in range(n):
-            dist[i] = ex * (src[i, 1] - pz) - ez * (src[i, 0] - px)
+        e1 = e + 1 if e < 3 else 0
+        px = cb[j, e, 0]
+        pz = cb[j, e, 1]
+        ex = cb[j, e1, 0] - px
+        ez = cb[j, e1, 1] - pz
+        # signed distance (times |edge|) of a vertex: >= 0 is inside (left of a CCW edge)
+        qx = src[n - 1, 0]
+        qz = src[n - 1, 1]
+        dq = ex * (qz - pz) - ez * (qx - px)
         m = 0
-        prv = n - 1
-        for i in range(n):
-            dc = dist[i]
-            dp = dist[prv]
+        n_in = 0
+        for k in range(n):
+            cx = src[k, 0]
+            cz = src[k, 1]
+            dc = ex * (cz - pz) - ez * (cx - px)
             if dc >= 0.0:
-                if dp < 0.0:
-                    t = dp / (dp - dc)
-                    dst[m, 0] = src[prv, 0] + t * (src[i, 0] - src[prv, 0])
-                    dst[m, 1] = src[prv, 1] + t * (src[i, 1] - src[prv, 1])
+                n_in += 1
+                if dq < 0.0:
+                    t = dq / (dq - dc)
+                    dst[m, 0] = qx + t * (cx - qx)
+                    dst[m, 1] = qz + t * (cz - qz)
                     m += 1
-                dst[m, 0] = src[i, 0]
-                dst[m, 1] = src[i, 1]
+                dst[m, 0] = cx
+                dst[m, 1] = cz
                 m += 1
-            elif dp >= 0.0:
-                t = dp / (dp - dc)
-                dst[m, 0] = src[prv, 0] + t * (src[i, 0] - src[prv, 0])
-                dst[m, 1] = src[prv, 1] + t * (src[i, 1] - src[prv, 1])
+            elif dq >= 0.0:
+                t = dq / (dq - dc)
+                dst[m, 0] = qx + t * (cx - qx)
+                dst[m, 1] = qz + t * (cz - qz)
                 m += 1
-            prv = i
+            qx = cx
+            qz = cz
+            dq = dc
+        if n_in == n:
+            continue  # the polygon lies inside this half-plane: dst is a copy of src, keep src
         if m < 3:
             return 0.0
         n = m
@@ -116,9 +125,12 @@ def _clip_area(pa, pb, buf_a, buf_b, dist):
         src = dst
         dst = tmp
     area = 0.0
-    for i in range(n):
-        j = (i + 1) % n
-        area += src[i, 0] * src[j, 1] - src[j, 0] * src[i, 1]
+    qx = src[n - 1, 0]
+    qz = src[n - 1, 1]
+    for k in range(n):
+        area += qx * src[k, 1] - src[k, 0] * qz
+        qx = src[k, 0]
+        qz = src[k, 1]
     return max(0.5 * area, 0.0)
 
 
@@ -144,20 +156,26 @@ def _bev_pair_kernel(ba, bb, criterion, out):
     cb = _all_corners(bb)
     buf_a = np.empty((_MAXV, 2))
     buf_b = np.empty((_MAXV, 2))
-    dist = np.empty(_MAXV)
+    nb = bb.shape[0]
+    rad_b = np.empty(nb)
+    area_b = np.empty(nb)
+    for j in range(nb):
+        rad_b[j] = 0.5 * math.sqrt(bb[j, 2] * bb[j, 2] + bb[j, 3] * bb[j, 3])
+        area_b[j] = abs(bb[j, 2] * bb[j, 3])
     for i in range(ba.shape[0]):
         ra = 0.5 * math.sqrt(ba[i, 2] * ba[i, 2] + ba[i, 3] * ba[i, 3])
         area_a = abs(ba[i, 2] * ba[i, 3])
-        for j in range(bb.shape[0]):
-            rb = 0.5 * math.sqrt(bb[j, 2] * bb[j, 2] + bb[j, 3] * bb[j, 3])
-            dx = ba[i, 0] - bb[j, 0]
-            dz = ba[i, 1] - bb[j, 1]
-            rr = ra + rb
+        xa = ba[i, 0]
+        za = ba[i, 1]
+        for j in range(nb):
+            dx = xa - bb[j, 0]
+            dz = za - bb[j, 1]
+            rr = ra + rad_b[j]
             if dx * dx + dz * dz >= rr * rr:
                 out[i, j] = 0.0
                 continue
-            inter = _clip_area(ca[i], cb[j], buf_a, buf_b, dist)
-            out[i, j] = _ratio(inter, area_a, abs(bb[j, 2] * bb[j, 3]), criterion)
+            inter = _clip_area(ca, i, cb, j, buf_a, buf_b)
+            out[i, j] = _ratio(inter, area_a, area_b[j], criterion)
 
 
 @njit(cache=True)
@@ -183,7 +201,6 @@ def _box7_pair_kernel(ba, bb, criterion, out):
     cb = _all_corners(bev_b)
     buf_a = np.empty((_MAXV, 2))
     buf_b = np.empty((_MAXV, 2))
-    dist = np.empty(_MAXV)
     for i in range(na):
         ra = 0.5 * math.sqrt(ba[i, 4] * ba[i, 4] + ba[i, 5] * ba[i, 5])
         vol_a = abs(ba[i, 3] * ba[i, 4] * ba[i, 5])
@@ -199,7 +216,7 @@ def _box7_pair_kernel(ba, bb, criterion, out):
             rr = ra + rb
             if dx * dx + dz * dz >= rr * rr:
                 continue
-            inter = _clip_area(ca[i], cb[j], buf_a, buf_b, dist) * iy
+            inter = _clip_area(ca, i, cb, j, buf_a, buf_b) * iy
             out[i, j] = _ratio(inter, vol_a, abs(bb[j, 3] * bb[j, 4] * bb[j, 5]), criterion)
 
 
