@@ -1,0 +1,259 @@
+"""Generate the synthetic KITTI-format world (see neurocs/synth/__init__.py for the layout).
+
+Every frame is generated from its own random streams ``default_rng([seed, frame_index, stream])``, so
+the output does not depend on the number of worker processes, and the same config gives byte-identical
+files (PNGs via OpenCV, npz written with fixed zip timestamps, json with fixed key order).
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import io
+import json
+import multiprocessing as mp
+import os
+import shutil
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from neurocs import geometry as G
+from neurocs import kitti as K
+from neurocs.configs.synth import SynthConfig
+from neurocs.synth import render as R
+from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib, lidar_pose
+from neurocs.synth.scene import sample_layout
+
+GENERATOR_VERSION = "synth-1"
+# occlusion level from the visible fraction of the unoccluded (amodal) mask: >= 0.8 -> 0, >= 0.4 -> 1, else 2
+OCCLUSION_THRESHOLDS = (0.8, 0.4)
+# config fields that do not change the generated files (excluded from the identity)
+_NON_CONTENT_FIELDS = ("workers",)
+
+
+@dataclass
+class ExactFrame:
+    """Exact ground truth of one frame, outside the KITTI layout."""
+    nocs: np.ndarray      # [H, W, 3] float32 exact NOCS of visible car pixels, 0 elsewhere
+    instance: np.ndarray  # [H, W] int32, 0 background, k = label row k + 1 (as instance_2)
+    depth: np.ndarray     # [H, W] float32 camera-frame z of the visible surface (metres), 0 = sky
+    amodal: np.ndarray    # [n_rows, H, W] bool unoccluded mask of each label row
+
+
+def world_identity(cfg: SynthConfig) -> str:
+    """Stable hash of the config (incl. seed and the detector) and the generator version."""
+    d = asdict(cfg)
+    for k in _NON_CONTENT_FIELDS:
+        d.pop(k, None)
+    s = json.dumps({"version": GENERATOR_VERSION, "config": d}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(s.encode()).hexdigest()[:16]
+
+
+def frame_ids(cfg: SynthConfig) -> list[str]:
+    return [f"{i:06d}" for i in range(cfg.frames)]
+
+
+def split_ids(cfg: SynthConfig) -> tuple[list[str], list[str]]:
+    """(train, val): a seeded permutation; val gets round(frames * val_fraction) frames."""
+    ids = frame_ids(cfg)
+    perm = np.random.default_rng([cfg.seed, 99]).permutation(len(ids))
+    n_val = int(round(len(ids) * cfg.val_fraction))
+    val = sorted(ids[i] for i in perm[:n_val])
+    train = sorted(ids[i] for i in perm[n_val:])
+    return train, val
+
+
+@functools.lru_cache(maxsize=1)
+def _pixel_rays() -> tuple[np.ndarray, np.ndarray]:
+    """(origin [3], dirs [H*W, 3]) through the pixel centres of image 2 (read-only)."""
+    P2 = kitti_calib().P2
+    v, u = np.mgrid[0:IMAGE_H, 0:IMAGE_W]
+    o, d = G.pixel_rays_cam(np.stack([u, v], -1).reshape(-1, 2).astype(np.float64), P2)
+    d.setflags(write=False)
+    return o, d
+
+
+def write_npz(path: Path, arrays: dict) -> None:
+    """Deterministic compressed npz (fixed zip timestamps), written atomically."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with zipfile.ZipFile(tmp, "w") as zf:
+        for name, arr in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+            zi = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            zf.writestr(zi, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
+    os.replace(tmp, path)
+
+
+def read_exact(root: Path, frame_id: str) -> ExactFrame:
+    """Read ``<root>/exact/<frame_id>.npz``."""
+    path = Path(root) / "exact" / f"{frame_id}.npz"
+    if not path.exists():
+        raise K.KittiFormatError(f"{path}: exact ground truth not found")
+    with np.load(path) as z:
+        H, W = (int(x) for x in z["shape"])
+        bits = z["amodal_bits"]
+        amodal = np.unpackbits(bits, axis=1, count=H * W).reshape(len(bits), H, W).astype(bool)
+        return ExactFrame(z["nocs"], z["instance"], z["depth"], amodal)
+
+
+@dataclass
+class FrameResult:
+    """What a worker hands back about one frame."""
+    frame_id: str
+    kins: list        # [(row, bbox, visible rle, amodal rle, layer)]
+    n_cars: int       # labelled cars
+    n_rows: int       # label rows
+    n_points: int     # Lidar points
+
+
+def _occlusion_level(frac: float) -> int:
+    return 0 if frac >= OCCLUSION_THRESHOLDS[0] else (1 if frac >= OCCLUSION_THRESHOLDS[1] else 2)
+
+
+def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
+    """Generate and write frame ``index`` into root/training and root/exact."""
+    fid = f"{index:06d}"
+    calib = kitti_calib()
+    P2 = calib.P2
+    origin, dirs = _pixel_rays()
+    layout = sample_layout(cfg, np.random.default_rng([cfg.seed, index, 1]), P2)
+    scene, gmap = R.build_scene(layout.objects)
+    cam = R.render_camera(layout, scene, gmap, origin, dirs, np.random.default_rng([cfg.seed, index, 2]),
+                          cfg.image_noise_std, cfg.image_blur_sigma)
+    pose = lidar_pose(calib)
+    ldirs = R.lidar_dirs(cfg.lidar_beams, cfg.lidar_elev_min, cfg.lidar_elev_max, cfg.lidar_az_step,
+                         cfg.lidar_az_half_fov)
+    pts = R.render_lidar(layout, scene, gmap, calib, pose, ldirs, cfg, np.random.default_rng([cfg.seed, index, 3]))
+    completion = R.depth_completion(cam.depth, cfg, np.random.default_rng([cfg.seed, index, 4]))
+
+    # ---- labels: labelled objects with visible pixels, ordered near to far
+    counts = np.bincount(cam.obj.ravel() + 1, minlength=len(layout.objects) + 1)[1:]
+    cand = [i for i, o in enumerate(layout.objects) if o.kind != "bg" and counts[i] > 0]
+    cand.sort(key=lambda i: (float(np.hypot(layout.objects[i].center[0], layout.objects[i].center[2])), i))
+    dirs_img = dirs.reshape(IMAGE_H, IMAGE_W, 3)
+    rows = dict(type=[], truncated=[], occluded=[], alpha=[], bbox=[], dims=[], loc=[], ry=[])
+    instance = np.zeros((IMAGE_H, IMAGE_W), np.int32)
+    amodal = []
+    kins = []
+    for row, i in enumerate(cand):
+        o = layout.objects[i]
+        loc = G.center_to_bottom_center(o.center, o.dims_hwl)
+        corners = G.boxes_to_corners_cam(loc, o.dims_hwl, o.ry)
+        full = G.box2d_from_corners(corners, P2)
+        box = G.box2d_from_corners(corners, P2, (IMAGE_W, IMAGE_H))
+        area_full = (full[2] - full[0]) * (full[3] - full[1])
+        area_in = max(box[2] - box[0], 0) * max(box[3] - box[1], 0)
+        trunc = float(np.clip(1 - area_in / max(area_full, 1e-9), 0, 1))
+        vis = cam.obj == i
+        amo = R.amodal_mask(o, origin, dirs_img, full) | vis
+        occ = _occlusion_level(vis.sum() / max(amo.sum(), 1))
+        instance[vis] = row + 1
+        amodal.append(amo)
+        for k, v in (("type", o.label_type), ("truncated", trunc), ("occluded", occ),
+                     ("alpha", float(G.alpha_from_ry(o.ry, loc[0], loc[2]))), ("bbox", box), ("dims", o.dims_hwl),
+                     ("loc", loc), ("ry", o.ry)):
+            rows[k].append(v)
+        kins.append((row, [float(x) for x in box], K.rle_encode(vis), K.rle_encode(amo), row))
+    labels = K.Labels.from_arrays(**rows) if cand else K.Labels()
+    nocs = cam.nocs.copy()
+    nocs[instance == 0] = 0  # NOCS only on labelled (visible) car pixels
+    tr = root / "training"
+    K.write_png(tr / "image_2" / f"{fid}.png", cam.image)
+    K.write_label(tr / "label_2" / f"{fid}.txt", labels)
+    K.write_calib(tr / "calib" / f"{fid}.txt", calib)
+    K.write_velodyne(tr / "velodyne" / f"{fid}.bin", pts)
+    K.write_depth_png(tr / "depth_dense" / f"{fid}.png", completion)
+    K.write_instance_png(tr / "instance_2" / f"{fid}.png", instance)
+    amo_arr = np.array(amodal, bool).reshape(len(amodal), -1) if amodal else np.zeros((0, IMAGE_H * IMAGE_W), bool)
+    (root / "exact").mkdir(parents=True, exist_ok=True)
+    write_npz(root / "exact" / f"{fid}.npz", {
+        "shape": np.array([IMAGE_H, IMAGE_W], np.int64), "nocs": nocs, "instance": instance, "depth": cam.depth,
+        "amodal_bits": np.packbits(amo_arr, axis=1)})
+    n_cars = sum(1 for t in rows["type"] if t == "Car")
+    return FrameResult(fid, kins, n_cars, len(cand), len(pts))
+
+
+def _worker(args):
+    cfg, index, root = args
+    return make_frame(cfg, index, Path(root))
+
+
+def write_kins_rle_json(path: Path, frames: list[dict]) -> None:
+    """Same schema as :func:`neurocs.kitti.write_kins_json`, from masks already RLE-encoded in the
+    workers (the masks of a whole world do not fit in memory at once)."""
+    images, anns = [], []
+    aid = 1
+    for f in frames:
+        images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
+        for row, bbox, vis, amo, layer in f["masks"]:
+            x1, y1, x2, y2 = [float(v) for v in bbox]
+            area = int(sum(vis["counts"][1::2]))
+            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": 1, "label_row": int(row),
+                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": vis, "a_segm": amo,
+                         "area": area, "layer_order": int(layer), "iscrowd": 0})
+            aid += 1
+    data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
+    K.atomic_write_text(path, json.dumps(data, separators=(",", ":")))
+
+
+def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> None:
+    """Write the whole world into out_dir (built in ``out_dir.parent/.<name>.partial``, renamed when
+    complete; ``world.json`` is written last). An existing out_dir is replaced."""
+    from neurocs.synth.detector import simulate_detections
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    if cfg.frames < 1:
+        raise ValueError(f"SynthConfig.frames must be >= 1, got {cfg.frames}")
+    part = out_dir.parent / f".{out_dir.name}.partial"
+    if part.exists():
+        shutil.rmtree(part)
+    (part / "training").mkdir(parents=True)
+    n = cfg.frames
+    jobs = [(cfg, i, str(part)) for i in range(n)]
+    workers = max(1, min(cfg.workers, n, os.cpu_count() or 1))
+    bar = tqdm(total=n, desc="synth world", unit="frame", disable=not progress)
+    results: list[FrameResult] = []
+    if workers == 1:
+        for j in jobs:
+            results.append(_worker(j))
+            bar.update()
+    else:
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(workers) as pool:
+            for r in pool.imap(_worker, jobs, chunksize=1):
+                results.append(r)
+                bar.update()
+    bar.close()
+    train, val = split_ids(cfg)
+    K.write_split(part / "ImageSets" / "train.txt", train)
+    K.write_split(part / "ImageSets" / "val.txt", val)
+    write_kins_rle_json(part / "training" / "kins" / "instances.json", [
+        {"image_id": int(r.frame_id), "file_name": f"{r.frame_id}.png", "height": IMAGE_H, "width": IMAGE_W,
+         "masks": r.kins} for r in results])
+    simulate_detections(cfg, part)
+    counts = {"frames": n, "train": len(train), "val": len(val), "cars": sum(r.n_cars for r in results),
+              "label_rows": sum(r.n_rows for r in results), "lidar_points": sum(r.n_points for r in results)}
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    os.replace(part, out_dir)
+    K.atomic_write_text(out_dir / "world.json", json.dumps(
+        {"identity": world_identity(cfg), "generator_version": GENERATOR_VERSION, "config": asdict(cfg),
+         "counts": counts}, indent=1, sort_keys=True) + "\n")
+
+
+def is_complete(root: Path, cfg: SynthConfig | None = None) -> bool:
+    """True when root/world.json exists (and, with cfg, records this config's identity)."""
+    p = Path(root) / "world.json"
+    if not p.exists():
+        return False
+    if cfg is None:
+        return True
+    try:
+        return json.loads(p.read_text()).get("identity") == world_identity(cfg)
+    except (OSError, json.JSONDecodeError):
+        return False
