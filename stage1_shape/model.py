@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = [
-    "Latents", "ShapeModel", "trilinear_corners", "trilinear_interp", "trunc_exp",
+    "Latents", "ShapeModel", "deform_grid", "trilinear_corners", "trilinear_interp", "trunc_exp",
     "marching_tetrahedra", "extract_mesh", "save_mesh_ply",
 ]
 
@@ -99,12 +99,30 @@ def _gather_interp(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
     return (feats * w[..., None]).sum(-2)
 
 
-def trilinear_interp(grid: Tensor, pts: Tensor, corners: tuple[Tensor, Tensor] | None = None) -> Tensor:
-    """Trilinear interpolation of per-instance grids.
+def _grid_sample_interp(grid: Tensor, pts: Tensor) -> Tensor:
+    """grid [Ig, N^3, C] flat (x, y, z, c); pts [I, P, 3] -> [I, P, C] via channels-last F.grid_sample.
+
+    The flat (x, y, z, c) memory *is* a channels-last-3d [Ig, C, D=x, H=y, W=z] tensor, so no copy is
+    made; grid_sample's (x, y, z) sample coordinates address (W, H, D) = our (z, y, x)."""
+    Ig, G, C = grid.shape
+    N = round(G ** (1.0 / 3.0))
+    I, P, _ = pts.shape
+    inp = grid.view(Ig, N, N, N, C).permute(0, 4, 1, 2, 3)                      # [Ig, C, x, y, z]
+    coords = (2.0 * pts.detach()).flip(-1)                                      # (z, y, x) in [-1, 1]
+    coords = coords.reshape(Ig, (I * P) // Ig, 1, 1, 3)
+    out = F.grid_sample(inp, coords, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.view(Ig, C, -1).transpose(1, 2).reshape(I, P, C)
+
+
+def trilinear_interp(grid: Tensor, pts: Tensor, corners: tuple[Tensor, Tensor] | None = None,
+                     backend: str = "grid_sample") -> Tensor:
+    """Trilinear interpolation of per-instance grids (no gradient to the points).
 
     grid: [I or 1, N, N, N, C] in (x, y, z, c) order (see module docstring), or its flat view
     [I or 1, N^3, C]; pts: [I, P, 3] NOCS -> [I, P, C]. A grid with leading 1 is shared by all instances.
-    ``corners`` may pass precomputed :func:`trilinear_corners` for this resolution."""
+    backend: "grid_sample" (channels-last F.grid_sample on the grid's own memory; about 2x faster than
+    gather on CPU, see bench/bench_stage1.py) or "gather" (index_select of the 8 corners; backward is
+    index_add_). ``corners`` may pass precomputed :func:`trilinear_corners` for the gather backend."""
     if grid.dim() == 5:
         N = grid.shape[1]
         grid = grid.reshape(grid.shape[0], N ** 3, grid.shape[-1])
@@ -116,10 +134,44 @@ def trilinear_interp(grid: Tensor, pts: Tensor, corners: tuple[Tensor, Tensor] |
     I, P, _ = pts.shape
     if Ig not in (1, I):
         raise ValueError(f"grid batch {Ig} does not match points batch {I}")
+    if backend == "grid_sample":
+        return _grid_sample_interp(grid, pts)
+    if backend != "gather":
+        raise ValueError(f"unknown interpolation backend {backend!r}")
     idx, w = corners if corners is not None else trilinear_corners(pts, N)
     if Ig > 1:
         idx = idx + (torch.arange(I, device=pts.device) * G).view(I, 1, 1)
     return _gather_interp(grid.reshape(Ig * G, C), idx, w)
+
+
+class _MaskedDeform(torch.autograd.Function):
+    """grid = mu + zb @ phi with the basis gradient taken only from rows with upd = True."""
+
+    @staticmethod
+    def forward(ctx, mu, zb, phi, upd):
+        ctx.save_for_backward(zb, phi, upd)
+        return torch.addmm(mu, zb, phi)
+
+    @staticmethod
+    def backward(ctx, g):
+        zb, phi, upd = ctx.saved_tensors
+        g_mu = g.sum(0, keepdim=True) if ctx.needs_input_grad[0] else None
+        g_z = g @ phi.t() if ctx.needs_input_grad[1] else None
+        g_phi = None
+        if ctx.needs_input_grad[2] and bool(upd.any()):
+            g_phi = (zb * upd[:, None].to(zb.dtype)).t() @ g
+        return g_mu, g_z, g_phi, None
+
+
+def deform_grid(mu: Tensor, zb: Tensor, phi: Tensor, update_bases: Tensor | None = None) -> Tensor:
+    """Instance grids ``mu + zb @ phi`` ([1, G], [I, B], [B, G] -> [I, G]) with one GEMM.
+
+    update_bases [I] bool (None = all): rows with False contribute nothing to phi's gradient (exactly:
+    their coefficients are zeroed in the basis-gradient GEMM; with no True row phi gets no gradient at
+    all), while z and mu get their full gradients -- as ``phi.detach()`` for those rows would give."""
+    if update_bases is None:
+        return torch.addmm(mu, zb, phi)
+    return _MaskedDeform.apply(mu, zb, phi, update_bases.to(device=zb.device, dtype=torch.bool))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -206,14 +258,18 @@ class ShapeModel(nn.Module):
     per grid family); num_bases: B (0 = canonical only; paper 64); hidden / mlp_layers: decoder MLPs;
     crop_size: expected encoder input S (any S >= 16 works; checked only for the channel count);
     deform: "form" or "mix" (same result, see module docstring); density_activation: "trunc_exp" or
-    "softplus"; grid_init_std: std of the initial grid features.
+    "softplus"; grid_init_std: std of the initial grid features; interp: trilinear back-end,
+    "grid_sample" (channels-last, default, faster on CPU) or "gather".
     """
 
     def __init__(self, levels: Sequence[int] = (16, 32, 64), feat_dim: int = 4, num_bases: int = 16,
                  hidden: int = 64, crop_size: int = 64, deform: str = "form",
                  density_activation: str = "trunc_exp", mlp_layers: int = 1,
-                 grid_init_std: float = 0.1, encoder_width: int = 32):
+                 grid_init_std: float = 0.1, encoder_width: int = 32, interp: str = "grid_sample"):
         super().__init__()
+        if interp not in ("grid_sample", "gather"):
+            raise ValueError(f"interp must be 'grid_sample' or 'gather', got {interp!r}")
+        self.interp = interp
         if deform not in ("form", "mix"):
             raise ValueError(f"deform must be 'form' or 'mix', got {deform!r}")
         if density_activation not in ("trunc_exp", "softplus"):
@@ -282,20 +338,13 @@ class ShapeModel(nn.Module):
         for mu, phi, cr in zip(mus, bases, corners):
             G = mu.shape[1] // C
             if B == 0:
-                out.append(trilinear_interp(mu.view(1, G, C), pts, cr))
+                out.append(trilinear_interp(mu.view(1, G, C), pts, cr, self.interp))
             elif self.deform == "form":
-                zb = z / B
-                if all_upd:
-                    grid = torch.addmm(mu, zb, phi)                                  # [I, G*C]
-                elif none_upd:
-                    grid = torch.addmm(mu, zb, phi.detach())
-                else:
-                    m = update_bases[:, None].to(z.dtype)
-                    grid = torch.addmm(mu, zb * m, phi) + (zb * (1 - m)) @ phi.detach()
-                out.append(trilinear_interp(grid.view(I, G, C), pts, cr))
+                grid = deform_grid(mu, z / B, phi, None if all_upd else update_bases)  # [I, G*C]
+                out.append(trilinear_interp(grid.view(I, G, C), pts, cr, self.interp))
             else:  # mix: interpolate [mu; phi_1..phi_B] as one shared grid of (B + 1) * C channels
                 stack = torch.cat([mu, phi], 0).view(B + 1, G, C).permute(1, 0, 2).reshape(1, G, (B + 1) * C)
-                f = trilinear_interp(stack, pts, cr).view(I, pts.shape[1], B + 1, C)
+                f = trilinear_interp(stack, pts, cr, self.interp).view(I, pts.shape[1], B + 1, C)
                 f_mu, f_b = f[:, :, 0], f[:, :, 1:]                                    # [I,P,C], [I,P,B,C]
                 if not all_upd:
                     f_b = f_b.detach() if none_upd else torch.where(
@@ -304,6 +353,9 @@ class ShapeModel(nn.Module):
         return torch.cat(out, -1)
 
     def _corners(self, pts: Tensor) -> list:
+        """Gather backend: corner indices / weights per level, shared by the shape and colour grids."""
+        if self.interp != "gather":
+            return [None] * len(self.levels)
         return [trilinear_corners(pts, r) for r in self.levels]
 
     def _sigma(self, f_shape: Tensor) -> Tensor:

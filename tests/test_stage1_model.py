@@ -54,7 +54,8 @@ def _random_latents(I, B, seed=1):
 # ----------------------------------------------------------------------------------------------------
 # interpolation and deformation
 # ----------------------------------------------------------------------------------------------------
-def test_trilinear_matches_grid_sample():
+@pytest.mark.parametrize("backend", ["gather", "grid_sample"])
+def test_trilinear_matches_grid_sample(backend):
     g = torch.Generator().manual_seed(0)
     I, N, C, P = 2, 5, 3, 200
     grid = torch.randn(I, N, N, N, C, generator=g, dtype=torch.float64)
@@ -63,31 +64,33 @@ def test_trilinear_matches_grid_sample():
     pts[:, 1] = torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
     pts[:, 2] = torch.tensor([0.25, -0.25, 0.0], dtype=torch.float64)           # exact grid nodes (N = 5)
     ref = grid_sample_reference(grid, pts)
-    out = trilinear_interp(grid, pts)
+    out = trilinear_interp(grid, pts, backend=backend)
     assert torch.allclose(out, ref, atol=1e-12), _maxdiff(out, ref)
     # Convention: node (i, j, k) sits at -0.5 + (i, j, k) / (N - 1).
     assert torch.allclose(out[:, 0], grid[:, 0, 0, 0]) and torch.allclose(out[:, 1], grid[:, -1, -1, -1])
     assert torch.allclose(out[:, 2], grid[:, 3, 1, 2])
     # A shared grid (leading 1) broadcasts over instances.
-    shared = trilinear_interp(grid[:1], pts)
+    shared = trilinear_interp(grid[:1], pts, backend=backend)
     assert torch.allclose(shared, grid_sample_reference(grid[:1].expand(I, -1, -1, -1, -1), pts), atol=1e-12)
 
 
-def test_trilinear_gradient_matches_grid_sample():
+@pytest.mark.parametrize("backend", ["gather", "grid_sample"])
+def test_trilinear_gradient_matches_grid_sample(backend):
     g = torch.Generator().manual_seed(3)
     grid = torch.randn(2, 4, 4, 4, 2, generator=g, dtype=torch.float64, requires_grad=True)
     pts = torch.rand(2, 50, 3, generator=g, dtype=torch.float64) - 0.5
     w = torch.randn(2, 50, 2, generator=g, dtype=torch.float64)
-    (ga,) = torch.autograd.grad((trilinear_interp(grid, pts) * w).sum(), grid)
+    (ga,) = torch.autograd.grad((trilinear_interp(grid, pts, backend=backend) * w).sum(), grid)
     (gb,) = torch.autograd.grad((grid_sample_reference(grid, pts) * w).sum(), grid)
     assert torch.allclose(ga, gb, atol=1e-12), _maxdiff(ga, gb)
 
 
+@pytest.mark.parametrize("interp", ["gather", "grid_sample"])
 @pytest.mark.parametrize("deform", ["form", "mix"])
-def test_deformed_grid_equation(deform):
+def test_deformed_grid_equation(deform, interp):
     """Phi = phi_mu + (sum_i z_i phi_i) / B, written as an explicit loop over bases."""
     B, I = 3, 2
-    model = _small_model(B, deform)
+    model = _small_model(B, deform, interp=interp)
     lat = _random_latents(I, B)
     pts = torch.rand(I, 40, 3, dtype=torch.float64) - 0.5
     feats = []
@@ -109,10 +112,11 @@ def test_deformed_grid_equation(deform):
     assert torch.allclose(trilinear_interp(dg[-1], pts), feats[-1], atol=1e-12)
 
 
-def test_form_and_mix_agree_with_gradients():
+@pytest.mark.parametrize("interp", ["gather", "grid_sample"])
+def test_form_and_mix_agree_with_gradients(interp):
     B, I = 4, 3
-    m_form = _small_model(B, "form", seed=5)
-    m_mix = _small_model(B, "mix", seed=5)
+    m_form = _small_model(B, "form", seed=5, interp=interp)
+    m_mix = _small_model(B, "mix", seed=5, interp="gather")
     m_mix.load_state_dict(m_form.state_dict())
     lat = _random_latents(I, B, seed=2)
     pts = torch.rand(I, 30, 3, dtype=torch.float64) - 0.5
@@ -160,6 +164,27 @@ def test_zero_bases_and_canonical():
     assert torch.allclose(m3.query(pts, Latents.canonical(2, 3, dtype=torch.float64))[0], m3.query(pts, None)[0])
 
 
+def test_deform_grid_mask_equals_detach():
+    """The one-GEMM masked deformation has the gradients of the two-GEMM phi.detach() formulation."""
+    from stage1_shape.model import deform_grid
+    g = torch.Generator().manual_seed(9)
+    mu = torch.randn(1, 10, generator=g, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(3, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    phi = torch.randn(4, 10, generator=g, dtype=torch.float64, requires_grad=True)
+    upd = torch.tensor([True, False, True])
+    w = torch.randn(3, 10, generator=g, dtype=torch.float64)
+    ga = torch.autograd.grad((deform_grid(mu, z, phi, upd) * w).sum(), (mu, z, phi))
+    m = upd[:, None].double()
+    ref = mu + (z * m) @ phi + (z * (1 - m)) @ phi.detach()
+    gb = torch.autograd.grad((ref * w).sum(), (mu, z, phi))
+    for a, b in zip(ga, gb):
+        assert torch.allclose(a, b, atol=1e-12), _maxdiff(a, b)
+    assert torch.count_nonzero(ga[2]) > 0
+    none = torch.autograd.grad((deform_grid(mu, z, phi, torch.zeros(3, dtype=torch.bool)) * w).sum(),
+                               (mu, z, phi), allow_unused=True)
+    assert none[2] is None and none[1] is not None
+
+
 def test_trunc_exp():
     x = torch.tensor([0.0, 1.0, 20.0], requires_grad=True)
     y = trunc_exp(x)
@@ -201,6 +226,7 @@ def test_gradients_reach_encoder_through_reparameterization():
 @pytest.mark.parametrize("deform", ["form", "mix"])
 def test_bases_frozen_for_low_quality(deform):
     model = _small_model(3, deform)
+    assert model.interp == "grid_sample"
     lat = _random_latents(2, 3)
     zs = lat.z_shape.clone().requires_grad_(True)
     lat = Latents(zs, lat.z_color.clone().requires_grad_(True), *[getattr(lat, k) for k in
