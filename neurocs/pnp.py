@@ -30,7 +30,10 @@ cost falls (then ``lam /= 10``), otherwise it is rejected and ``lam *= 10``. Eac
 cost, ``H = J^T W J`` and ``g = J^T W r`` once, at the candidate (so an accepted candidate already carries
 the normal equations of the next iteration). The iteration count is fixed; an object whose relative step
 ``||dq|| / (1 + ||t||)`` or (accepted) relative cost decrease falls below ``tol`` is frozen by a
-per-object mask (and the numba path simply leaves its loop there: same iterates).
+per-object mask (and the numba path simply leaves its loop there: same iterates). The step test is
+the main one: ``||dq|| / (1 + ||t||) < tol``; an accepted relative cost decrease below ``tol**2`` also
+stops (the IRLS cost is flat along the yaw-depth valley of side-on cars, so a cost test at ``tol`` would
+stop millimetres short).
 
 Robust initialization (EPro-PnP's random-sample LM, "RSLMSolver"): per object ``num_proposals``
 subsets of ``points_per_proposal`` points are drawn *with replacement* with probability proportional to
@@ -92,7 +95,7 @@ class PnPResult:
     yaw: Tensor         # [N] radians, wrapped to [-pi, pi), camera-y rotation (geometry.yaw_to_rotation)
     t: Tensor           # [N, 3] box centre, camera frame, metres
     cost: Tensor        # [N] final robust cost, sum over points of huber(||w (pi(.) - p)||)
-    converged: Tensor   # [N] bool: relative step / cost change below tol in the last iteration, finite,
+    converged: Tensor   # [N] bool: relative step < tol (or cost change < tol^2) in the last iteration, finite,
                         #     and at least 2 real points
     covariance: Tensor  # [N, 4, 4] (J^T W J)^-1 of (theta, tx, ty, tz) at the solution (W = IRLS weights;
                         #     J includes the point weights); NaN where J^T W J is singular
@@ -213,7 +216,7 @@ def _lm_torch(x, p, w, b, q, delta, eps, lam0, n_iter, tol):
         accept = active & finite_c & (cost_c < cost)
         rel_step = torch.linalg.vector_norm(step, dim=-1) / (1.0 + torch.linalg.vector_norm(q[..., 1:], dim=-1))
         rel_cost = (cost - cost_c) / torch.clamp(cost, min=_TINY)
-        it_conv = torch.isfinite(cost) & ((rel_step < tol) | (accept & (rel_cost < tol)))
+        it_conv = torch.isfinite(cost) & ((rel_step < tol) | (accept & (rel_cost < tol * tol)))
         q = torch.where(accept[..., None], qc, q)
         cost = torch.where(accept, cost_c, cost)
         H = torch.where(accept[..., None, None], H_c, H)
@@ -269,8 +272,10 @@ def _wrap(a: Tensor) -> Tensor:
 
 def _covariance(H: Tensor) -> Tensor:
     L, info = torch.linalg.cholesky_ex(H)
+    ok = (info == 0)[..., None, None]
+    L = torch.where(ok, L, torch.eye(4, dtype=H.dtype, device=H.device))   # cholesky_inverse raises on 0
     cov = torch.cholesky_inverse(L)
-    return torch.where((info == 0)[..., None, None], cov, torch.full_like(cov, float("nan")))
+    return torch.where(ok, cov, torch.full_like(cov, float("nan")))
 
 
 def _draw_proposals(wsc: Tensor, num_proposals: int, points_per_proposal: int, generator):
@@ -424,7 +429,7 @@ _NB_FASTMATH = {"reassoc", "contract"}
 _COST_CHUNK = 64
 
 if _HAVE_NUMBA:
-    @nb.njit(cache=True, fastmath=_NB_FASTMATH)
+    @nb.njit(cache=True, fastmath=_NB_FASTMATH, error_model="numpy")
     def _nb_eval(x0, x1, x2, p0, p1, w0, w1, n, yaw, tx, ty, tz, delta, eps, Hg):
         """cost at (yaw, t+b) over points 0..n-1; Hg[0:10] = upper H (00,01,02,03,11,12,13,22,23,33), Hg[10:14] = g."""
         c = math.cos(yaw)
@@ -478,7 +483,7 @@ if _HAVE_NUMBA:
         Hg[10] = g0; Hg[11] = g1; Hg[12] = g2; Hg[13] = g3
         return cost
 
-    @nb.njit(cache=True, fastmath=_NB_FASTMATH)
+    @nb.njit(cache=True, fastmath=_NB_FASTMATH, error_model="numpy")
     def _nb_cost_bounded(x0, x1, x2, p0, p1, w0, w1, n, yaw, tx, ty, tz, delta, eps, bound):
         """Robust cost over points 0..n-1, abandoned (returns inf) once a chunk's partial sum exceeds bound."""
         c = math.cos(yaw)
@@ -501,7 +506,7 @@ if _HAVE_NUMBA:
                 return np.inf
         return total
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, error_model="numpy")
     def _nb_chol4(Hg, lam, A, out_L):
         """Cholesky of H + lam diag(max(diag H, floor)) from packed Hg; returns False if not PD."""
         d0 = Hg[0]; d1 = Hg[4]; d2 = Hg[7]; d3 = Hg[9]
@@ -515,7 +520,7 @@ if _HAVE_NUMBA:
                 A[i, j] = A[j, i]
         return _nb_chol_inplace(A, out_L)
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, error_model="numpy")
     def _nb_chol_inplace(A, L):
         for i in range(4):
             for j in range(4):
@@ -534,7 +539,7 @@ if _HAVE_NUMBA:
                 L[i, j] = sacc / L[j, j]
         return True
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, error_model="numpy")
     def _nb_chol_solve(L, rhs, out):
         y = np.empty(4)
         for i in range(4):
@@ -548,7 +553,7 @@ if _HAVE_NUMBA:
                 sacc -= L[k, i] * out[k]
             out[i] = sacc / L[i, i]
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, error_model="numpy")
     def _nb_lm(x0, x1, x2, p0, p1, w0, w1, n, bx, by, bz, q, delta, eps, lam0, n_iter, tol, Hg, scratch):
         """LM from q (in place). Returns (cost, converged); Hg holds H, g at the returned q."""
         A = scratch[0]
@@ -580,7 +585,7 @@ if _HAVE_NUMBA:
             tn = math.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
             rel_step = sn / (1.0 + tn)
             rel_cost = (cost - cost_c) / max(cost, 1e-30)
-            it_conv = math.isfinite(cost) and (rel_step < tol or (accept and rel_cost < tol))
+            it_conv = math.isfinite(cost) and (rel_step < tol or (accept and rel_cost < tol * tol))
             if accept:
                 q[0] = qc0; q[1] = qc1; q[2] = qc2; q[3] = qc3
                 cost = cost_c
@@ -594,7 +599,7 @@ if _HAVE_NUMBA:
                 break
         return cost, conv
 
-    @nb.njit(cache=True)
+    @nb.njit(cache=True, error_model="numpy")
     def _nb_linear_t(x0, x1, x2, p0, p1, w0, w1, n, bx, by, bz, yaw, q):
         c = math.cos(yaw)
         s = math.sin(yaw)
@@ -629,7 +634,7 @@ if _HAVE_NUMBA:
         q[2] = (r1 - m12 * tz) / m11
         q[3] = tz
 
-    @nb.njit(parallel=True, cache=True)
+    @nb.njit(parallel=True, cache=True, error_model="numpy")
     def _nb_solve(X, Pn, W, B, q_init, use_init, yaw0, idx, delta, eps, lam0, proposal_iter, num_iter, tol,
                   out_q, out_cost, out_conv, out_cov):
         """X [3, N, K], Pn [2, N, K], W [2, N, K], B [N, 3], q_init [N, 4], yaw0 [N, P], idx [N, P, S]."""
@@ -729,7 +734,8 @@ def solve_pnp_reference(x_obj, p_norm, weights, b, huber_delta, init_yaw, init_t
     """Slow, obviously correct reference: per object ``scipy.optimize.least_squares(loss="huber",
     f_scale=huber_delta)`` in numpy float64, from the given start, on the residual vector
     ``e_i = || w_i * (pi(R_y x_i + t + b) - p_i) ||`` (one entry per real point, so that scipy's Huber on
-    each entry is the Huber of the per-point norm), finite-difference Jacobian.
+    each entry is the Huber of the per-point norm), finite-difference Jacobian, Jacobian-scaled variables,
+    tolerances 1e-15 and one restart from its own solution.
 
     x_obj [N, K, 3], p_norm [N, K, 2], weights [N, K, 2] or [N, K] (0 = padding), b [3] or [N, 3],
     init_yaw [N], init_t [N, 3] -> (yaw [N] wrapped, t [N, 3]) numpy float64."""
@@ -757,8 +763,10 @@ def solve_pnp_reference(x_obj, p_norm, weights, b, huber_delta, init_yaw, init_t
             return np.sqrt((r ** 2).sum(-1))
 
         q0 = np.concatenate([[float(np.asarray(init_yaw)[n])], np.asarray(init_t, np.float64)[n]])
-        sol = least_squares(fun, q0, loss="huber", f_scale=huber_delta, method="trf", jac="3-point",
-                            xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=2000)
+        opts = dict(loss="huber", f_scale=huber_delta, method="trf", jac="3-point", x_scale="jac",
+                    xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=5000)
+        sol = least_squares(fun, q0, **opts)
+        sol = least_squares(fun, sol.x, **opts)   # a restart: trf creeps along the flat yaw-depth valley
         yaw_out[n] = (sol.x[0] + np.pi) % (2 * np.pi) - np.pi
         t_out[n] = sol.x[1:]
     return yaw_out, t_out
@@ -787,12 +795,15 @@ class SyntheticPnP:
 
 
 def synthetic_problem(N: int, K: int, *, seed: int = 0, noise_px: float = 0.0, outlier_frac: float = 0.0,
-                      depth_range=(5.0, 60.0), P2: np.ndarray = KITTI_P2) -> SyntheticPnP:
+                      outlier_mode: str = "image", depth_range=(5.0, 60.0),
+                      P2: np.ndarray = KITTI_P2) -> SyntheticPnP:
     """KITTI-like cars: yaw ~ U[-pi, pi), depth ~ U(depth_range), centre x/z ~ U[-0.6, 0.6], centre
     y ~ 1.65 - h/2 + N(0, 0.1) m, l ~ U[3.5, 4.8], h ~ U[1.4, 1.7], w ~ U[1.5, 1.9]. Points uniform on
     the box faces visible from camera 2 (area weighted), projected with P2 = K [I | b], plus isotropic
     Gaussian pixel noise (noise_px) in normalized units (/ f). A fraction outlier_frac of the points is
-    replaced by uniform random points inside the box (a wrong NOCS), keeping their image points."""
+    corrupted: outlier_mode "image" moves the image point by 20-100 px in a random direction (a gross
+    outlier); "nocs" replaces the 3D point by a uniform random point inside the box (a wrong NOCS, which
+    is a coherent, milder error that biases any robust M-estimator towards the box centre)."""
     from .geometry import split_p2, yaw_to_rotation
 
     rng = np.random.default_rng(seed)
@@ -824,6 +835,13 @@ def synthetic_problem(N: int, K: int, *, seed: int = 0, noise_px: float = 0.0, o
     p = Xc[..., :2] / Xc[..., 2:3]
     p = p + rng.normal(0, 1, p.shape) * noise_px / Kmat[0, 0]
     outlier = rng.random((N, K)) < outlier_frac
-    wrong = rng.uniform(-0.5, 0.5, (N, K, 3)) * lhw[:, None]
-    x = np.where(outlier[..., None], wrong, x)
+    if outlier_mode == "nocs":
+        wrong = rng.uniform(-0.5, 0.5, (N, K, 3)) * lhw[:, None]
+        x = np.where(outlier[..., None], wrong, x)
+    elif outlier_mode == "image":
+        ang = rng.uniform(-np.pi, np.pi, (N, K))
+        rad = rng.uniform(20.0, 100.0, (N, K)) / Kmat[0, 0]
+        p = np.where(outlier[..., None], p + rad[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1), p)
+    else:
+        raise ValueError(f"synthetic_problem: unknown outlier_mode {outlier_mode!r}")
     return SyntheticPnP(x_obj=x, p_norm=p, yaw=yaw, t=t, lhw=lhw, b=b, K=Kmat, outlier=outlier)
