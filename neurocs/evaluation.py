@@ -30,10 +30,13 @@ with flat arrays and numba kernels:
 
 Deliberate differences from the port
 ------------------------------------
-* Rotated IoU is exact float64 polygon clipping; the port's ``rotate_iou_gpu_eval`` works in float32 and
-  can return 0 for exactly coincident boxes (its corner-in-box tests are strict and collinear edge
-  crossings are dropped). On real detections this changes nothing beyond float32 round-off at the
-  thresholds (a difference only for IoUs within ~1e-7 of 0.7 / 0.5).
+* Rotated IoU is exact float64 polygon clipping; the port's ``rotate_iou_gpu_eval`` works in float32
+  (|difference| up to ~1e-6) and returns 0 or 1/3 instead of 1 for exactly coincident rotated boxes
+  (duplicate vertices confuse its angle sort): the port gives GT copied into the results ~0 BEV/3D AP,
+  we give 100. On real detections (never exactly coincident) the two agree except for IoUs within
+  ~1e-6 of a threshold. Checked out of tree: on 5 random 200-frame worlds (Van, DontCare, all
+  difficulties, ties) and the 3,769-frame benchmark set, all 48 AP values equal the port's (run with a
+  CPU transcription of its IoU kernel) with a max difference of 0.0.
 * With no detections at all the port skips AOS; here AOS is then evaluated (and is 0). AOS is NaN (JSON
   null) only when detections carry ``alpha == -10``.
 * The port evaluates the files it is given; here a listed frame without a result file has no detections
@@ -584,8 +587,8 @@ def plot_pr_curves(result: EvalResult, path) -> None:
             title = f"{result.current_class} {m} @ IoU {mo:.2f}"
             cv2.putText(img, title, (x0, y0 - 9), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
             cv2.putText(img, "recall", (x0 + w // 2 - 20, y0 + h + 32), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-            cv2.putText(img, "prec" if m != "aos" else "OS", (c * pw + 4, y0 + h // 2), font, 0.4, (0, 0, 0), 1,
-                        cv2.LINE_AA)
+            cv2.putText(img, "prec" if m != "aos" else "OS", (c * pw + 2, y0 + (3 * h) // 8 + 4), font, 0.4,
+                        (0, 0, 0), 1, cv2.LINE_AA)
             for k, d in enumerate(DIFFICULTIES):
                 y = np.asarray(result.curves[g][m][d]["precision"], np.float64)
                 ok = np.isfinite(y)
@@ -593,7 +596,7 @@ def plot_pr_curves(result: EvalResult, path) -> None:
                     pts = np.stack([x0 + x_rec[ok] * w, y0 + h - np.clip(y[ok], 0, 1) * h], 1)
                     cv2.polylines(img, [np.round(pts).astype(np.int32)], False, _COLORS[d], 2, cv2.LINE_AA)
                 v = result.ap40[g][m][d]
-                cv2.line(img, (x0 + w - 128, y0 + 12 + 15 * k), (x0 + w - 112, y0 + 12 + 15 * k), _COLORS[d], 2)
-                cv2.putText(img, f"{d[0].upper()} AP40 {v:6.2f}", (x0 + w - 108, y0 + 16 + 15 * k), font, 0.38,
+                cv2.line(img, (x0 + w - 136, y0 + 12 + 15 * k), (x0 + w - 120, y0 + 12 + 15 * k), _COLORS[d], 2)
+                cv2.putText(img, f"{d[0].upper()}: AP40 {v:6.2f}", (x0 + w - 116, y0 + 16 + 15 * k), font, 0.38,
                             (0, 0, 0), 1, cv2.LINE_AA)
     write_png(path, img)

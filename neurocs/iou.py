@@ -13,6 +13,9 @@ Conventions (from :mod:`neurocs.geometry`)
   ``max(0, min(y_a, y_b) - max(y_a - h_a, y_b - h_b))``.
 * 3D IoU = BEV intersection area x vertical overlap / (vol_a + vol_b - intersection volume).
 
+Unlike the float32 ``rotate_iou_gpu_eval`` of the KITTI Python port (which returns 0 or 1/3 for some
+exactly coincident rotated boxes), everything here is float64 and exact up to round-off.
+
 Algorithm: Sutherland-Hodgman clipping of one convex quadrilateral by the four half-planes of the other
 (points on an edge count as inside), shoelace area. Coincident boxes give 1 (to ~1e-15), boxes that only
 touch give 0 (to ~1e-15), nested boxes give area_small / area_big. Pairs whose bounding circles do not
