@@ -1,0 +1,93 @@
+"""Stage 2 driver: NOCS pseudo ground truth rendered from the stage-1 shape model into HDF5.
+
+For each split of ``stage2.splits`` ("train" -> ``dataset.train_split``, "val" -> ``dataset.val_split``,
+anything else is an ImageSets name) writes ``labels_<split>.h5`` (schema: :mod:`neurocs.labels_h5`;
+rendering and resuming: :mod:`stage2_labels.render_labels`). On the synthetic world it then measures the
+labels against the exact NOCS (:mod:`stage2_labels.quality`): ``quality.json``, a printed table and
+``quality_<split>.png``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+import yaml
+
+from neurocs.config import to_plain
+from neurocs.dataset import KittiDataset
+from neurocs.pipeline import StageContext, StageSpec
+from stage2_labels import quality as Q
+from stage2_labels.render_labels import write_label_file
+
+__all__ = ["STAGE", "run", "imageset_of", "stage1_key_of"]
+
+
+def imageset_of(split: str, cfg) -> str:
+    """Config split name -> ImageSets file name."""
+    return {"train": cfg.dataset.train_split, "val": cfg.dataset.val_split}.get(split, split)
+
+
+def stage1_key_of(folder: Path) -> str:
+    """The key of a published stage-1 artifact (its manifest, else the folder name)."""
+    m = Path(folder) / "manifest.json"
+    if m.is_file():
+        try:
+            return str(json.loads(m.read_text()).get("key", Path(folder).name))
+        except json.JSONDecodeError:
+            pass
+    return Path(folder).name
+
+
+def run(ctx: StageContext) -> dict:
+    from stage1_shape.checkpoint import load_shape_model
+
+    sec = ctx.section
+    s1 = Path(ctx.inputs["stage1_shape"])
+    model, meta = load_shape_model(s1 / "model.pt", ctx.device)
+    crop_size = int(meta.get("crop_size", model.crop_size))
+    enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
+    s1key = stage1_key_of(s1)
+    config_yaml = yaml.safe_dump(to_plain(sec), sort_keys=True)
+    metrics: dict = {"splits": {}}
+    results = []
+    ctx.work_dir.mkdir(parents=True, exist_ok=True)
+    for split in sec.splits:
+        imageset = imageset_of(split, ctx.cfg)
+        ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=False, load_depth=False,
+                          synthetic=False)
+        out = ctx.work_dir / f"labels_{split}.h5"
+        if out.exists():     # finished before an interruption of a later split
+            metrics["splits"][split] = {"instances": None, "resumed_complete": True}
+        else:
+            with torch.inference_mode():
+                st = write_label_file(out, ds, model, split=split, map_size=sec.map_size,
+                                      box_enlarge=sec.box_enlarge, encoder_enlarge=enc_enlarge,
+                                      crop_size=crop_size, n_samples=sec.n_samples,
+                                      batch_instances=sec.batch_instances, stage1_key=s1key,
+                                      config_yaml=config_yaml, compression_level=sec.compression_level,
+                                      device=ctx.device, progress=ctx.progress,
+                                      extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity})
+            metrics["splits"][split] = {"instances": st.num_instances, "seconds": round(st.seconds, 3),
+                                        "instances_per_s": round(st.rendered / max(st.seconds, 1e-9), 2),
+                                        "resumed": st.resumed}
+        if ctx.data.synthetic:
+            qds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, synthetic=True)
+            r = Q.evaluate_label_file(out, qds, ctx.progress, panel_count=sec.panels)
+            if r.panel_items:
+                Q.write_panel(ctx.work_dir / f"quality_{split}.png", r.panel_items)
+            results.append(r)
+            a = r.buckets.get("all")
+            if a is not None:
+                metrics["splits"][split]["quality_all"] = {s: {"median_cm": v.median_cm, "p90_cm": v.p90_cm,
+                                                               "coverage": v.coverage}
+                                                           for s, v in a.sources.items()}
+    if results:
+        Q.write_quality_json(ctx.work_dir / "quality.json", results)
+        print(Q.format_table(results), file=sys.stderr)
+    return metrics
+
+
+STAGE = StageSpec(name="stage2_labels", number=2, section="stage2", inputs=lambda cfg: ("stage1_shape",), run=run,
+                  title="NOCS pseudo labels (HDF5)")

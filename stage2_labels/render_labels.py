@@ -1,0 +1,250 @@
+"""Rendering NOCS pseudo labels from the stage-1 shape model and writing them into the label HDF5.
+
+Rays
+----
+A label map of ``S x S`` pixels covers the crop window (x0, y0, x1, y1) of the image, stretched; its pixel
+(i, j) is centred at the image point :func:`neurocs.dataset.crop_pixel_centres` gives (the same transform
+as ``crop_resize`` for images and masks). One ray per map pixel starts at camera 2's centre, goes through
+that image point (``geometry.pixel_rays_cam``, unit direction, ``t`` in metres) and is moved into the NOCS
+space of the instance's ground-truth box (``X_obj = R_y(ry)^T (X_cam - centre)``, then ``/ [l, h, w]``) --
+the stage-1 ray convention of ``stage1_shape.render`` (see its module docstring).
+
+Rendering
+---------
+The latent code is the mean of q(z|I) (``model.encode(crops, sample=False)``) from the stage-1 encoder
+input (``stage1_shape.encoder_input.encoder_input``) over the window stage 1 was trained with (its
+``meta["box_enlarge"]``); samples are the bin midpoints (``stratified=False``), so labels are
+deterministic. Stored per pixel: the raw rendered NOCS ``sum_k w_k x_k / m``, the occupancy ``m`` and the
+colour composited over black ``sum_k w_k c_k`` (divide by ``m`` for the surface colour). Consumers use
+the occupancy (> 0.5) and the GT mask to decide where the NOCS is a label.
+
+Storage and resuming
+--------------------
+:func:`write_label_file` renders a split in fixed batches (batch ``b`` = instances ``[b B, (b + 1) B)`` in
+the order of ``KittiDataset.instance_refs()``), writes each batch into ``<path>.partial``, flushes, and only
+then sets ``done`` for its instances. A re-run opens the partial file and renders the batches not done;
+because the batches are fixed, the result is bit-identical to an uninterrupted run. When every instance
+is done the file is marked complete and renamed onto ``path``.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, NamedTuple, Sequence
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from neurocs import geometry as geo
+from neurocs import labels_h5
+from neurocs.dataset import InstanceView, KittiDataset, crop_pixel_centres, crop_resize, instance_view
+
+__all__ = [
+    "LabelRays", "LabelMaps", "label_rays", "render_label_maps", "render_views", "visible_mask_map",
+    "WriteStats", "write_label_file", "partial_path",
+]
+
+
+class LabelRays(NamedTuple):
+    origins: np.ndarray   # [S*S, 3] float32 NOCS (camera 2's centre, repeated)
+    dirs: np.ndarray      # [S*S, 3] float32 NOCS per metre of ray (not unit)
+    uv: np.ndarray        # [S*S, 2] float64 image (u, v) of the map pixel centres, row-major
+
+
+class LabelMaps(NamedTuple):
+    nocs: np.ndarray        # [I, S, S, 3] float32 rendered NOCS (raw, also where occupancy is low)
+    occupancy: np.ndarray   # [I, S, S] float32 accumulated opacity in [0, 1]
+    rgb: np.ndarray         # [I, S, S, 3] float32 colour composited over black, in [0, 1]
+
+
+def label_rays(P2, window, map_size: int, center, ry: float, dims_hwl) -> LabelRays:
+    """Rays through the ``map_size x map_size`` pixel centres of ``window`` in the box's NOCS space.
+
+    P2: [3, 4]; window: (x0, y0, x1, y1) image pixels; center: [3] box centre (camera frame, not the
+    bottom centre); ry: yaw; dims_hwl: [3] label order. uv = crop_pixel_centres(window, (S, S))."""
+    dims = np.asarray(dims_hwl, np.float64)
+    if dims.shape != (3,) or np.any(dims <= 0):
+        raise ValueError(f"dims_hwl must be 3 positive sizes, got {dims_hwl}")
+    S = int(map_size)
+    uv = crop_pixel_centres(window, (S, S)).reshape(-1, 2)             # [R, 2]
+    o_cam, d_cam = geo.pixel_rays_cam(uv, P2)                          # [3], [R, 3] unit
+    o_obj = geo.cam_to_obj(np.asarray(o_cam)[None], np.asarray(center, np.float64), ry)[0]
+    d_obj = d_cam @ geo.yaw_to_rotation(ry)                            # rows R^T d
+    s = geo.dims_hwl_to_lhw(dims)
+    o_n = np.broadcast_to(o_obj / s, d_obj.shape)
+    return LabelRays(o_n.astype(np.float32), (d_obj / s).astype(np.float32), uv)
+
+
+@torch.no_grad()
+def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.ndarray, map_size: int,
+                      n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
+    """Render label maps for I instances in one batch.
+
+    model: stage-1 ShapeModel (eval mode); crops: [I, 4, C, C] encoder inputs; origins, dirs: [I, S*S, 3]
+    NOCS rays (:func:`label_rays`); the rays are rendered in chunks of at most ``max_points`` samples
+    (over all I instances). Latents are the posterior means."""
+    from stage1_shape.render import render_instances
+
+    I, R = origins.shape[:2]
+    S = int(map_size)
+    if crops.ndim != 4 or crops.shape[0] != I or origins.shape != (I, S * S, 3) or dirs.shape != origins.shape:
+        raise ValueError(f"render_label_maps: crops {crops.shape}, origins {origins.shape}, dirs {dirs.shape} "
+                         f"for {I} instances of {S}x{S} rays")
+    dev = torch.device(device)
+    lat = model.encode(torch.from_numpy(np.ascontiguousarray(crops, np.float32)).to(dev), sample=False)
+    o = torch.from_numpy(np.ascontiguousarray(origins, np.float32)).to(dev)
+    d = torch.from_numpy(np.ascontiguousarray(dirs, np.float32)).to(dev)
+    chunk = max(1, int(max_points) // max(1, I * int(n_samples)))
+    nocs, occ, rgb = [], [], []
+    for a in range(0, R, chunk):
+        out = render_instances(model, lat, o[:, a:a + chunk], d[:, a:a + chunk], n_samples=int(n_samples),
+                               stratified=False)
+        nocs.append(out.nocs.float().cpu())
+        occ.append(out.occupancy.float().cpu())
+        rgb.append(out.rgb.float().cpu())
+    nocs_t = torch.cat(nocs, 1).view(I, S, S, 3).numpy()
+    occ_t = torch.cat(occ, 1).view(I, S, S).numpy()
+    rgb_t = torch.cat(rgb, 1).view(I, S, S, 3).numpy()
+    return LabelMaps(nocs_t, np.clip(occ_t, 0.0, 1.0), np.clip(rgb_t, 0.0, 1.0))
+
+
+def visible_mask_map(view: InstanceView, map_size: int) -> np.ndarray:
+    """The GT visible mask of a view resized to [S, S] (nearest) -> bool."""
+    h, w = view.visible.shape
+    return crop_resize(view.visible, (0, 0, w, h), (map_size, map_size), nearest=True)
+
+
+def render_views(model, enc_views: Sequence[InstanceView], label_views: Sequence[InstanceView], map_size: int,
+                 crop_size: int, n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
+    """Label maps of instances: encoder input from ``enc_views`` (stage-1 window), rays over the windows of
+    ``label_views`` (the same instances, stage-2 window)."""
+    from stage1_shape.encoder_input import encoder_input
+
+    if len(enc_views) != len(label_views):
+        raise ValueError(f"{len(enc_views)} encoder views for {len(label_views)} label views")
+    S = int(map_size)
+    if not label_views:
+        z = np.zeros((0, S, S), np.float32)
+        return LabelMaps(np.zeros((0, S, S, 3), np.float32), z, np.zeros((0, S, S, 3), np.float32))
+    crops = np.stack([encoder_input(v, crop_size) for v in enc_views])
+    rays = [label_rays(v.P2, v.window, S, v.center, v.ry, v.dims) for v in label_views]
+    return render_label_maps(model, crops, np.stack([r.origins for r in rays]), np.stack([r.dirs for r in rays]),
+                             S, n_samples, device, max_points)
+
+
+# ------------------------------------------------------------------------------------------------------
+# The label file of one split
+# ------------------------------------------------------------------------------------------------------
+@dataclass
+class WriteStats:
+    path: Path                 # the complete label file
+    num_instances: int         # instances in the file
+    rendered: int              # instances rendered by this call (the rest were done before a resume)
+    batches: int               # batches rendered by this call
+    seconds: float             # wall time of this call
+    resumed: bool              # a partial file was continued
+
+
+def partial_path(path: str | Path) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def _open_partial(part: Path, n: int, map_size: int, stage1_key: str, config_yaml: str,
+                  refs: list[tuple[str, int]]) -> h5py.File:
+    """Validate a partial file left by an interrupted run (schema, truncation, same job) and open it r+."""
+    f = labels_h5.open_label_file(part, require_complete=False)   # raises LabelFileError naming the file
+    try:
+        attrs = dict(f.attrs)
+        same = (int(attrs.get("map_size", -1)) == map_size and len(f["row"]) == n
+                and str(attrs.get("stage1_key")) == stage1_key and str(attrs.get("config")) == config_yaml)
+        if same and n:
+            fids = [x.decode() for x in f["frame_id"][...]]
+            same = fids == [r[0] for r in refs] and f["row"][...].tolist() == [r[1] for r in refs]
+        if not same:
+            raise labels_h5.LabelFileError(
+                f"{part}: partial label file of another job (instances, map size, stage-1 key or config differ); "
+                "delete it to start over")
+    finally:
+        f.close()
+    try:
+        return h5py.File(part, "r+")
+    except OSError as e:
+        raise labels_h5.LabelFileError(f"{part}: cannot reopen the partial label file for writing: {e}") from None
+
+
+def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: str, map_size: int,
+                     box_enlarge: float, encoder_enlarge: float, crop_size: int, n_samples: int,
+                     batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
+                     device="cpu", progress: bool = True, on_batch: Callable[[int], None] | None = None,
+                     extra_attrs: dict | None = None) -> WriteStats:
+    """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
+
+    on_batch(k) is called after the k-th batch of this call has been written and flagged done (tests use
+    it to simulate a kill)."""
+    import time
+
+    t0 = time.time()
+    path = Path(path)
+    part = partial_path(path)
+    S = int(map_size)
+    B = max(1, int(batch_instances))
+    refs = dataset.instance_refs()
+    n = len(refs)
+    resumed = part.exists()
+    if resumed:
+        f = _open_partial(part, n, S, stage1_key, config_yaml, refs)
+    else:
+        f = labels_h5.create_label_file(part, n, S, split, stage1_key, config_yaml, compression_level)
+        if n:
+            f["frame_id"][...] = np.array([r[0].encode() for r in refs], dtype="S6")
+            f["row"][...] = np.array([r[1] for r in refs], np.int32)
+        f.attrs.update(extra_attrs or {})
+        f.flush()
+    rendered = batches = 0
+    try:
+        done = f["done"][...] if n else np.zeros(0, bool)
+        todo = [b for b in range(0, n, B) if not done[b:b + B].all()]
+        frames: dict[str, object] = {}
+        bar = tqdm(total=n, initial=int(done.sum()), desc=f"stage2 labels {split}", unit="inst",
+                   disable=not progress, leave=False)
+        for b in todo:
+            idx = list(range(b, min(b + B, n)))
+            need = {refs[i][0] for i in idx}
+            frames = {k: v for k, v in frames.items() if k in need}
+            for fid in sorted(need - set(frames)):
+                frames[fid] = dataset.frame(fid)
+            lab_views = [instance_view(frames[refs[i][0]], refs[i][1], box_enlarge) for i in idx]
+            enc_views = lab_views if encoder_enlarge == box_enlarge else [
+                instance_view(frames[refs[i][0]], refs[i][1], encoder_enlarge) for i in idx]
+            maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device)
+            sl = slice(idx[0], idx[-1] + 1)
+            f["window"][sl] = np.array([v.window for v in lab_views], np.int32)
+            f["box"][sl] = np.array([np.r_[v.dims, v.loc, v.ry] for v in lab_views], np.float64)
+            f["bbox"][sl] = np.array([v.bbox for v in lab_views], np.float64)
+            f["truncated"][sl] = np.array([v.truncated for v in lab_views], np.float32)
+            f["occluded"][sl] = np.array([v.occluded for v in lab_views], np.int8)
+            f["difficulty"][sl] = np.array([v.difficulty for v in lab_views], np.int8)
+            f["P2"][sl] = np.array([v.P2 for v in lab_views], np.float64)
+            f["nocs"][sl] = maps.nocs.astype(np.float16)
+            f["occupancy"][sl] = maps.occupancy.astype(np.float16)
+            f["mask"][sl] = np.stack([visible_mask_map(v, S) for v in lab_views]).astype(np.uint8)
+            f["rgb"][sl] = np.round(maps.rgb * 255.0).astype(np.uint8)
+            f.flush()                                   # maps on disk before they are flagged done
+            f["done"][sl] = True
+            f.flush()
+            rendered += len(idx)
+            batches += 1
+            bar.update(len(idx))
+            if on_batch is not None:
+                on_batch(batches)
+        bar.close()
+        labels_h5.mark_complete(f)
+    finally:
+        f.close()
+    os.replace(part, path)
+    return WriteStats(path, n, rendered, batches, time.time() - t0, resumed)
+
