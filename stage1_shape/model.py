@@ -22,9 +22,13 @@ Decoders: density ``sigma = act(MLP_s(f_shape))`` in 1/metre (``act`` = truncate
 follow parts, e.g. windows vs body), no view dependence.
 
 Basis freezing: ``update_bases[I]`` (bool) marks instances whose loss may train the basis grids
-(high-quality: >= 40 px tall, occlusion level 0). For the others the basis contribution is computed
-with ``phi.detach()``: gradients still reach ``z`` (and the encoder), the canonical grid and the MLPs,
-but never the bases.
+(high-quality: >= 40 px tall, occlusion level 0). For the others the basis contribution acts as if
+computed with ``phi.detach()``: gradients still reach ``z`` (and the encoder), the canonical grid and
+the MLPs, but never the bases ("form": one GEMM whose basis-gradient GEMM zeroes those rows, see
+:func:`deform_grid`; "mix": the interpolated basis features of those rows are detached). A batch with
+no flagged row leaves the bases' ``.grad`` None. Note that Adam still moves the bases on such a step if
+they carry momentum from earlier steps; a driver that wants them truly still should step the basis
+parameter group only when some row is flagged.
 """
 from __future__ import annotations
 
