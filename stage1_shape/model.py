@@ -26,9 +26,8 @@ Basis freezing: ``update_bases[I]`` (bool) marks instances whose loss may train 
 computed with ``phi.detach()``: gradients still reach ``z`` (and the encoder), the canonical grid and
 the MLPs, but never the bases ("form": one GEMM whose basis-gradient GEMM zeroes those rows, see
 :func:`deform_grid`; "mix": the interpolated basis features of those rows are detached). A batch with
-no flagged row leaves the bases' ``.grad`` None. Note that Adam still moves the bases on such a step if
-they carry momentum from earlier steps; a driver that wants them truly still should step the basis
-parameter group only when some row is flagged.
+no flagged row leaves the bases' ``.grad`` None, so with ``zero_grad(set_to_none=True)`` (the default)
+torch's optimizers skip them on that step (a zero-filled grad would still let Adam's momentum move them).
 """
 from __future__ import annotations
 
