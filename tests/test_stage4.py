@@ -96,7 +96,8 @@ def test_oracle_correspondences_recover_gt_pose(hand_frame):
         ctr = geo.bottom_center_to_center(loc, dims)
         err_t = np.abs(sol.center[n] - ctr).max()
         err_r = abs(float(geo.wrap_angle(sol.yaw[n] - ry)))
-        assert err_t < 0.01 and err_r < 1e-3, (n, err_t, err_r)
+        # exact data: ~1e-8 m in practice; 1e-4 m is far below the 7 mm a half-pixel convention slip gives
+        assert err_t < 1e-4 and err_r < 1e-5, (n, err_t, err_r)
     # A's pixels inside B's box, taken as B's: a wrong pose (the instance selection matters)
     wrong = L.oracle_correspondences(box2d(*CAR_B), CAR_B[0], inst, nocs, 1, K)
     sol_w = _solve([wrong])
@@ -127,6 +128,56 @@ def test_oracle_frame_matching_and_no_match(hand_frame):
     corrs, pre = D.oracle_frame(fr, det, ("Car",))
     assert pre.tolist() == [L.SOLVED, L.NO_MATCH]
     assert len(corrs[0]) > 500 and len(corrs[1]) == 0
+
+
+class FakeStudent:
+    """Duck-typed stand-in for stage3_student.model.Student that "predicts" the exact NOCS: crops are
+    S x S windows at native resolution (S = crop_size pixels), so crop pixel centres are image pixel
+    centres and the exact maps are sampled without interpolation."""
+
+    def __init__(self, inst, nocs, crop_size=400):
+        self.inst, self.nocs, self.crop_size = inst, nocs, crop_size
+        self.windows = None
+
+    def make_crops(self, image, boxes2d):
+        from neurocs.dataset import crop_array
+        S = self.crop_size
+        c = (boxes2d[:, :2] + boxes2d[:, 2:]) / 2
+        x0 = np.floor(c - S / 2).astype(np.int64)
+        self.windows = np.concatenate([x0, x0 + S], 1)
+        crops = np.stack([crop_array(image, tuple(w)) for w in self.windows])
+        return torch.from_numpy(crops).permute(0, 3, 1, 2).float() / 255.0, self.windows.copy()
+
+    def predict(self, crops, tta_flip):
+        from types import SimpleNamespace
+        from neurocs.dataset import crop_array
+        assert crops.shape[1:] == (3, self.crop_size, self.crop_size)
+        ids = np.stack([crop_array(self.inst, tuple(w)) for w in self.windows[:len(crops)]])
+        nocs = np.stack([crop_array(self.nocs, tuple(w)) for w in self.windows[:len(crops)]])
+        # the car of each crop = the most frequent non-zero id at the crop centre row
+        fg = np.zeros(ids.shape, np.float32)
+        for k in range(len(ids)):
+            vals, cnt = np.unique(ids[k][ids[k] > 0], return_counts=True)
+            fg[k] = ids[k] == vals[np.argmax(cnt)]
+        fg_t = torch.from_numpy(fg)
+        return SimpleNamespace(fg_prob=fg_t, nocs=torch.from_numpy(nocs), weight=fg_t.clone(),
+                               log_sigma=torch.zeros_like(fg_t), features=torch.zeros(len(ids), 1, 1, 1))
+
+
+def test_student_crop_path_recovers_pose_with_exact_predictions(hand_frame):
+    inst, nocs = hand_frame
+    K, _ = geo.split_p2(P2)
+    fake = FakeStudent(inst, nocs)
+    bb = box2d(*CAR_A)[None]
+    crops, windows = fake.make_crops(np.zeros((H_IMG, W_IMG, 3), np.uint8), bb)
+    pred = fake.predict(crops, True)
+    det = kitti.Labels.from_arrays(["Car"], [0], [0], [0], bb, [CAR_A[0]], [CAR_A[1]], [0.0], [0.9])
+    corrs = D.student_correspondences(pred, windows, det, K, 0.5)
+    assert len(corrs[0]) == (inst == 1).sum()
+    sol = _solve(corrs)
+    ctr = geo.bottom_center_to_center(CAR_A[1], CAR_A[0])
+    assert sol.status[0] == L.SOLVED
+    assert np.abs(sol.center[0] - ctr).max() < 1e-4 and abs(float(geo.wrap_angle(sol.yaw[0] - CAR_A[2]))) < 1e-5
 
 
 def test_match_greedy_hand_case():
@@ -326,3 +377,40 @@ def test_oracle_source_refused_on_real_data(tmp_path):
                        work_dir=tmp_path, key="k", device="cpu", progress=False)
     with pytest.raises(PipelineError, match="synthetic world"):
         D.run(ctx)
+
+
+def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
+    """The student source with an untrained (random) student: every variant is written and evaluated,
+    counts add up, scores are IoU x detector score (pnp) or the detector score (no_score variant), and
+    the oracle reference rides along. Checks the plumbing, not accuracy."""
+    from neurocs.config import load_config
+    from neurocs.pipeline import DataSource, StageContext
+    from stage3_student.model import Student
+    torch.manual_seed(0)
+    art = tmp_path / "student"
+    art.mkdir()
+    torch.save(Student(backbone="resnet18", crop_size=32, bf16=False).checkpoint(), art / "model.pt")
+    cfg = load_config(None, ["run.device=cpu", "run.progress=false", "stage4.pictures=1", "stage4.fg_threshold=0.3",
+                             "dataset.max_frames=2"])
+    assert D.STAGE.inputs(cfg) == ("stage3_student",)
+    data = DataSource(root=tiny_world, detections=tiny_world / "detections", identity="tiny", synthetic=True)
+    work = tmp_path / "work"
+    work.mkdir()
+    ctx = StageContext(cfg=cfg, section=cfg.stage4, data=data, inputs={"stage3_student": art}, work_dir=work,
+                       key="k", device="cpu", progress=False)
+    m = D.run(ctx)
+    ev = json.loads((work / "eval.json").read_text())["val"]
+    assert set(ev) == {"base", "pnp", "pnp_fusion", "oracle_pnp", "oracle_pnp_fusion", "pnp_fusion_no_tta",
+                       "pnp_fusion_no_score"}
+    s = m["val"]["solve"]
+    assert s["solved"] + s["unsolved"] == m["val"]["detections"]
+    assert m["val"]["oracle_solve"]["solved"] > 0
+    ids = kitti.read_split(tiny_world / "ImageSets" / "val.txt")[:2]
+    assert sorted(p.stem for p in (work / "results/val/data").glob("*.txt")) == sorted(ids)
+    for fid in ids:
+        det = kitti.read_label(tiny_world / "detections/val" / f"{fid}.txt", result=True)
+        pnp = kitti.read_label(work / "variants/pnp/val/data" / f"{fid}.txt", result=True)
+        nos = kitti.read_label(work / "variants/pnp_fusion_no_score/val/data" / f"{fid}.txt", result=True)
+        assert len(pnp) == len(nos) == len(det)
+        np.testing.assert_allclose(nos.score, det.score, atol=1e-4)
+        assert (pnp.score <= det.score + 1e-4).all() and (pnp.score >= 0).all()
