@@ -291,17 +291,19 @@ def run(ctx: StageContext) -> dict:
             other = ~np.isin(det.type, classes)
             if want_oracle:
                 c, p = oracle_frame(frame, det, classes)
-                corr["oracle"].extend(c)
+                corr["oracle"].extend(L.subsample(x, sec.max_points) for x in c)   # bound memory early
                 pre["oracle"][idx] = np.where(other, OTHER_CLASS, p)
             if use_student and len(det):
                 pred, win = student_predict(student, frame.image, det.bbox, sec.tta_flip, ctx.device)
                 preds[fid] = (pred, win)
-                corr["student"].extend(student_correspondences(pred, win, det, K, sec.fg_threshold))
+                corr["student"].extend(L.subsample(x, sec.max_points)
+                                       for x in student_correspondences(pred, win, det, K, sec.fg_threshold))
                 pre["student"][idx] = np.where(other, OTHER_CLASS, 0)
                 if sec.tta_flip:
                     pred2, win2 = student_predict(student, frame.image, det.bbox, False, ctx.device)
                     preds_no_tta[fid] = (pred2, win2)
-                    corr["student_no_tta"].extend(student_correspondences(pred2, win2, det, K, sec.fg_threshold))
+                    corr["student_no_tta"].extend(L.subsample(x, sec.max_points) for x in
+                                                  student_correspondences(pred2, win2, det, K, sec.fg_threshold))
                     pre["student_no_tta"][idx] = pre["student"][idx]
             if fid in pictures:
                 if sec.nocs_source == "oracle" and frame.exact is not None:
