@@ -81,7 +81,7 @@ def label_rays(P2, window, map_size: int, center, ry: float, dims_hwl) -> LabelR
 @torch.no_grad()
 def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.ndarray, map_size: int,
                       n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
-    """Render label maps for I instances in one batch.
+    """Render label maps for I instances in one batch (only the rays that hit the box are evaluated).
 
     model: stage-1 ShapeModel (eval mode); crops: [I, 4, C, C] encoder inputs; origins, dirs: [I, S*S, 3]
     NOCS rays (:func:`label_rays`); the rays are rendered in chunks of at most ``max_points`` samples
@@ -93,22 +93,34 @@ def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.nd
     if crops.ndim != 4 or crops.shape[0] != I or origins.shape != (I, S * S, 3) or dirs.shape != origins.shape:
         raise ValueError(f"render_label_maps: crops {crops.shape}, origins {origins.shape}, dirs {dirs.shape} "
                          f"for {I} instances of {S}x{S} rays")
+    from stage1_shape.render import ray_cube_intersection
+
     dev = torch.device(device)
     lat = model.encode(torch.from_numpy(np.ascontiguousarray(crops, np.float32)).to(dev), sample=False)
     o = torch.from_numpy(np.ascontiguousarray(origins, np.float32)).to(dev)
     d = torch.from_numpy(np.ascontiguousarray(dirs, np.float32)).to(dev)
+    # Rays that miss the cube render to exactly 0 (no samples count): render only the hits, packed to the
+    # largest hit count of the batch (shorter rows are padded with their own misses), and scatter back.
+    _, _, hit = ray_cube_intersection(o, d)                                    # [I, R]
+    R_hit = int(hit.sum(1).max()) if I else 0
+    order = torch.argsort((~hit).to(torch.int8), dim=1, stable=True)[:, :R_hit]   # [I, R_hit] hits first
+    o_p = torch.gather(o, 1, order[..., None].expand(-1, -1, 3))
+    d_p = torch.gather(d, 1, order[..., None].expand(-1, -1, 3))
     chunk = max(1, int(max_points) // max(1, I * int(n_samples)))
     nocs, occ, rgb = [], [], []
-    for a in range(0, R, chunk):
-        out = render_instances(model, lat, o[:, a:a + chunk], d[:, a:a + chunk], n_samples=int(n_samples),
+    for a in range(0, R_hit, chunk):
+        out = render_instances(model, lat, o_p[:, a:a + chunk], d_p[:, a:a + chunk], n_samples=int(n_samples),
                                stratified=False)
-        nocs.append(out.nocs.float().cpu())
-        occ.append(out.occupancy.float().cpu())
-        rgb.append(out.rgb.float().cpu())
-    nocs_t = torch.cat(nocs, 1).view(I, S, S, 3).numpy()
-    occ_t = torch.cat(occ, 1).view(I, S, S).numpy()
-    rgb_t = torch.cat(rgb, 1).view(I, S, S, 3).numpy()
-    return LabelMaps(nocs_t, np.clip(occ_t, 0.0, 1.0), np.clip(rgb_t, 0.0, 1.0))
+        nocs.append(out.nocs.float())
+        occ.append(out.occupancy.float())
+        rgb.append(out.rgb.float())
+    full = torch.zeros(I, R, 7, device=dev)
+    if R_hit:
+        packed = torch.cat([torch.cat(nocs, 1), torch.cat(occ, 1)[..., None], torch.cat(rgb, 1)], -1)
+        full.scatter_(1, order[..., None].expand(-1, -1, 7), packed)
+    full = full.cpu().view(I, S, S, 7).numpy()
+    return LabelMaps(np.ascontiguousarray(full[..., :3]), np.clip(full[..., 3], 0.0, 1.0),
+                     np.clip(full[..., 4:], 0.0, 1.0))
 
 
 def visible_mask_map(view: InstanceView, map_size: int) -> np.ndarray:

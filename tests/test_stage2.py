@@ -171,8 +171,18 @@ def test_batched_render_equals_single_and_reference(world):
     for k in range(3):
         one = render_views(model, views[k:k + 1], views[k:k + 1], S, 16, 8)
         assert np.allclose(one.nocs[0], maps.nocs[k], atol=1e-5) and np.allclose(one.occupancy[0], maps.occupancy[k], atol=1e-6)
-    # against the slow per-ray reference renderer of stage 1, for the posterior-mean latents
+    # packing only the rays that hit the box changes nothing: stage 1's renderer over all rays
     from stage1_shape.encoder_input import encoder_input
+    rays = [label_rays(v.P2, v.window, S, v.center, v.ry, v.dims) for v in views]
+    assert not all(geo.ray_box_intersection_obj(r.origins, r.dirs, 0.5)[2].all() for r in rays)   # some miss
+    lat_all = model.encode(torch.from_numpy(np.stack([encoder_input(v, 16) for v in views])), sample=False)
+    with torch.no_grad():
+        out = render_instances(model, lat_all, torch.from_numpy(np.stack([r.origins for r in rays])),
+                               torch.from_numpy(np.stack([r.dirs for r in rays])), n_samples=8, stratified=False)
+    assert np.allclose(out.occupancy.numpy().reshape(3, S, S), maps.occupancy, atol=1e-6)
+    assert np.allclose(out.nocs.numpy().reshape(3, S, S, 3), maps.nocs, atol=1e-5)
+    assert np.allclose(out.rgb.numpy().reshape(3, S, S, 3), maps.rgb, atol=1e-6)
+    # against the slow per-ray reference renderer of stage 1, for the posterior-mean latents
     v = views[0]
     lat = model.encode(torch.from_numpy(encoder_input(v, 16)[None]), sample=False)
     r = label_rays(v.P2, v.window, S, v.center, v.ry, v.dims)
