@@ -27,4 +27,14 @@ class Stage3Config:
     w_score: float = 1.0  # weight of the IoU score L2
     size_noise: float = 0.05  # relative size perturbation (like a detector's) for the PnP in training
     bf16: bool = True  # bf16 autocast on CPU / CUDA where supported
-    num_workers: int = 0  # data-loader worker processes (0 = in the main process)
+    num_workers: int = 0  # data-loader worker processes (0 = in the main process, with a prefetch thread)
+    prefetch: int = 2  # batches built ahead by the prefetch thread when num_workers = 0 (0 = synchronous)
+    decoder_channels: int = 64  # channels of the top-down decoder (and of the features fed to the score head)
+    score_channels: int = 64  # channels of the score head's convolutions
+    warmup_frac: float = 0.05  # fraction of the steps with a linear learning-rate warm-up (then cosine decay to 0)
+    pnp_stride: int = 2  # PnP in training uses every pnp_stride-th crop pixel along each axis
+    pnp_proposals: int = 32  # random-sample proposals of the PnP in training
+    pnp_iter: int = 10  # LM iterations of the PnP in training
+    pnp_huber_delta: float = 0.01  # Huber threshold of the PnP in training (normalized units; weights have mean 1)
+    val_tta: bool = True  # flip test-time augmentation in the validation metrics
+    val_every: int = 1  # validate every this many epochs (and after the last one)

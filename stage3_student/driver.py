@@ -1,0 +1,278 @@
+"""Stage 3 driver: train the crop student on the stage-2 label HDF5; publish ``model.pt``.
+
+Artifact (ctx.work_dir, renamed to the artifact folder on return):
+  model.pt        {"kwargs", "state_dict", "meta": {crop_size, enlarge, mask_context, backbone, ...}}
+                  (:func:`stage3_student.model.load_student`)
+  metrics.jsonl   one line per epoch: losses, throughput, data-wait fraction, validation metrics
+  checkpoint.pt   resumable state (model, optimizer, epoch, metrics), written atomically after each
+                  epoch; a killed run resumes from it (the epoch order, augmentation and PnP randomness
+                  are functions of (seed, epoch), so a resumed run repeats what the killed one would do)
+
+Validation (every ``val_every`` epochs), on the val split's GT boxes (no jitter), flip TTA if ``val_tta``:
+* against the *exact* NOCS of the synthetic world (``ctx.data.synthetic``), prefix ``exact_``;
+* against ``labels_<val_split>.h5`` of the stage-2 artifact when it exists, prefix ``labels_``:
+  NOCS error x size in cm over GT-mask pixels (median, p90), mask IoU (mean over instances, fg_prob > 0.5),
+  and the Spearman correlation of the predicted score with the true 3D IoU of the PnP box (size
+  perturbed by ``size_noise`` with a fixed seed).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from neurocs import geometry as geo
+from neurocs.dataset import KittiDataset, crop_resize, crop_window
+from neurocs.pipeline import StageContext, StageSpec
+
+from .data import BatchLoader, CropParams, ImageCache, LabelSet
+from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
+from .model import Student, load_pretrained_backbone
+
+__all__ = ["STAGE", "run", "train_student", "evaluate_student", "exact_label_set", "TrainResult"]
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def build_student(sec) -> Student:
+    m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
+                decoder_channels=sec.decoder_channels, score_channels=sec.score_channels, bf16=sec.bf16)
+    if sec.pretrained:
+        missing, _ = load_pretrained_backbone(m.backbone, sec.pretrained)
+        m.meta["pretrained_missing_keys"] = len(missing)
+    return m
+
+
+def pnp_options(sec) -> PnPOptions:
+    return PnPOptions(stride=sec.pnp_stride, num_proposals=sec.pnp_proposals, num_iter=sec.pnp_iter,
+                      huber_delta=sec.pnp_huber_delta)
+
+
+def lr_factor(step: int, total: int, warmup_frac: float) -> float:
+    """Linear warm-up over warmup_frac of the steps, then cosine decay to 0."""
+    w = max(1, int(round(warmup_frac * total)))
+    if step < w:
+        return (step + 1) / w
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
+
+
+def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: torch.Generator,
+                   opts: PnPOptions) -> tuple[LossTerms, object]:
+    pred = model(batch.crops)
+    lm = mask_loss(pred.fg_prob, batch.mask)
+    ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid)
+    lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid)
+    ls = torch.zeros((), device=lm.device)
+    if sec.score_head:
+        tg = pnp_on_batch(pred, batch, sec.size_noise, rng, opts, gen)
+        ls = score_loss(model.predict_iou(pred, tg.jac_map), tg.iou)
+    total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
+    return LossTerms(total, lm, ln, lu, ls), pred
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+
+def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool = False) -> tuple[LabelSet, ImageCache]:
+    """A LabelSet of the split's instances with the *exact* NOCS / visible mask of the synthetic world,
+    sampled (nearest) at the crop pixel centres of ``crop_window(bbox, enlarge)`` at ``size`` — the windows
+    evaluation crops use, so no resampling error enters the reference."""
+    from tqdm import tqdm
+    fids, rows, wins, boxes, bboxes, P2s, nocs, masks = [], [], [], [], [], [], [], []
+    cache = ImageCache.__new__(ImageCache)
+    cache.image_dir, cache.images = ds.train_dir / ds.cfg.image_dir, {}
+    for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
+        fr = ds.frame(fid)
+        if fr.exact is None:
+            raise ValueError(f"frame {fid}: the synthetic world has no exact NOCS for it")
+        rs = ds.instance_rows(fr.labels)
+        if len(rs) == 0:
+            continue
+        cache.images[fid] = fr.image
+        L = fr.labels
+        for r in rs:
+            win = crop_window(L.bbox[r], enlarge)
+            fids.append(fid)
+            rows.append(r)
+            wins.append(win)
+            boxes.append(np.concatenate([L.dims[r], L.loc[r], [L.ry[r]]]))
+            bboxes.append(L.bbox[r])
+            P2s.append(fr.calib.P2)
+            nocs.append(crop_resize(fr.exact.nocs.astype(np.float32), win, (size, size), nearest=True).astype(np.float16))
+            masks.append(crop_resize((fr.exact.instance == r + 1).astype(np.uint8), win, (size, size), nearest=True))
+    if not fids:
+        raise ValueError(f"{ds.root}: split {ds.split} has no instances for the exact evaluation")
+    ls = LabelSet(path=ds.root / "exact", frame_id=np.array(fids), row=np.array(rows), window=np.array(wins),
+                  box=np.array(boxes), bbox=np.array(bboxes), P2=np.array(P2s), nocs=np.stack(nocs), mask=np.stack(masks))
+    return ls, cache
+
+
+@torch.no_grad()
+def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, device: str, tta: bool,
+                     seed: int = 0, batch_size: int = 64) -> dict:
+    """Validation metrics on GT boxes (see the module docstring). Returns a flat dict of floats."""
+    from scipy.stats import spearmanr
+    was = model.training
+    model.eval()
+    params = CropParams.from_config(sec, augment=False)
+    loader = BatchLoader(images, labels, params, batch_size, augment=False, drop_last=False, prefetch=0)
+    rng = np.random.default_rng([seed, 99])
+    gen = torch.Generator().manual_seed(seed + 99)
+    errs, ious_mask, score_pred, score_true = [], [], [], []
+    opts = pnp_options(sec)
+    for batch in loader:
+        b = batch.to(device)
+        pred = model.predict(b.crops, tta_flip=tta)
+        lhw = torch.from_numpy(geo.dims_hwl_to_lhw(batch.box[:, :3].numpy())).float().to(device)
+        e = torch.linalg.vector_norm((pred.nocs - b.nocs) * lhw[:, None, None], dim=-1) * 100.0
+        errs.append(e[b.nocs_valid].float().cpu().numpy())
+        pf = pred.fg_prob > 0.5
+        gt = b.mask > 0.5
+        inter = (pf & gt).flatten(1).sum(1).float()
+        union = (pf | gt).flatten(1).sum(1).float()
+        ious_mask.append(torch.where(union > 0, inter / union.clamp(min=1), torch.ones_like(inter)).cpu().numpy())
+        if sec.score_head:
+            tg = pnp_on_batch(pred, batch, sec.size_noise, rng, opts, gen)
+            score_pred.append(model.predict_iou(pred, tg.jac_map).float().cpu().numpy())
+            score_true.append(tg.iou.cpu().numpy())
+    model.train(was)
+    err = np.concatenate(errs) if errs else np.zeros(0)
+    out = {"instances": float(len(labels)),
+           "nocs_err_cm_median": float(np.median(err)) if len(err) else float("nan"),
+           "nocs_err_cm_p90": float(np.percentile(err, 90)) if len(err) else float("nan"),
+           "mask_iou": float(np.concatenate(ious_mask).mean())}
+    if score_pred:
+        sp, st = np.concatenate(score_pred), np.concatenate(score_true)
+        rho = spearmanr(sp, st).statistic if (sp.std() > 0 and st.std() > 0) else float("nan")
+        out.update(score_spearman=float(rho), pnp_iou_mean=float(st.mean()), score_mean=float(sp.mean()))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+@dataclass
+class TrainResult:
+    model: Student
+    history: list[dict]       # one dict per epoch (what metrics.jsonl holds)
+    seconds: float            # training wall time of this call (excluding resumed epochs)
+    resumed_from: int         # epochs already done when this call started
+
+
+def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, device: str = "cpu", seed: int = 0,
+                  progress: bool = False, val_sets: dict | None = None, stop_after_epoch: int | None = None) -> TrainResult:
+    """Train (or resume) the student. val_sets: {prefix: (LabelSet, ImageCache)} evaluated each
+    ``val_every`` epochs. stop_after_epoch simulates a kill after that many epochs (tests)."""
+    from tqdm import tqdm
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    model = build_student(sec).to(device).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
+    params = CropParams.from_config(sec, augment=True)
+    steps_per_epoch = max(1, len(labels) // sec.batch_size) if len(labels) >= sec.batch_size else 1
+    total = steps_per_epoch * sec.epochs
+    ck_path = work_dir / "checkpoint.pt"
+    start, history = 0, []
+    if ck_path.exists():
+        ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start, history = int(ck["epoch"]), list(ck["history"])
+    opts = pnp_options(sec)
+    val_sets = val_sets or {}
+    t_start = time.perf_counter()
+    bar = tqdm(total=total, initial=start * steps_per_epoch, desc="stage3 train", disable=not progress)
+    for epoch in range(start, sec.epochs):
+        model.train()
+        loader = BatchLoader(images, labels, params, sec.batch_size, seed=seed, epoch=epoch, augment=True,
+                             drop_last=True, num_workers=sec.num_workers, prefetch=sec.prefetch)
+        rng = np.random.default_rng([seed, epoch, 11])
+        gen = torch.Generator().manual_seed(seed * 100003 + epoch)
+        sums = np.zeros(5)
+        n = 0
+        t0 = time.perf_counter()
+        for k, batch in enumerate(loader):
+            step = epoch * steps_per_epoch + k
+            for g in opt.param_groups:
+                g["lr"] = sec.lr * lr_factor(step, total, sec.warmup_frac)
+            terms, _ = compute_losses(model, batch.to(device), sec, rng, gen, opts)
+            if not torch.isfinite(terms.total):
+                raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: "
+                                         f"{[float(t) for t in terms]}")
+            opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            opt.step()
+            sums += np.array([float(t.detach()) for t in terms])
+            n += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{sums[0] / n:.4f}")
+        dt = time.perf_counter() - t0
+        avg = sums / max(n, 1)
+        rec = {"epoch": epoch + 1, "loss": float(avg[0]), "mask": float(avg[1]), "nocs": float(avg[2]),
+               "unc": float(avg[3]), "score": float(avg[4]), "lr": float(opt.param_groups[0]["lr"]), "seconds": dt,
+               "crops_per_s": n * sec.batch_size / max(dt, 1e-9), "data_wait_frac": loader.wait_s / max(dt, 1e-9)}
+        if (epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs:
+            for prefix, (vl, vi) in val_sets.items():
+                for k2, v in evaluate_student(model, vl, vi, sec, device, sec.val_tta, seed).items():
+                    rec[f"{prefix}_{k2}"] = float(v)
+        history.append(rec)
+        _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                      "history": history}, ck_path)
+        _atomic_text(work_dir / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch and epoch + 1 < sec.epochs:
+            bar.close()
+            raise KeyboardInterrupt(f"stage 3: stopped after epoch {epoch + 1} (simulated kill)")
+    bar.close()
+    model.eval()
+    return TrainResult(model, history, time.perf_counter() - t_start, start)
+
+
+def run(ctx: StageContext) -> dict:
+    sec = ctx.section
+    cfg = ctx.cfg
+    lab_dir = Path(ctx.inputs["stage2_labels"])
+    train_path = lab_dir / f"labels_{cfg.dataset.train_split}.h5"
+    labels = LabelSet.load(train_path)
+    ds_train = KittiDataset(ctx.data.root, cfg.dataset.train_split, cfg.dataset, load_lidar=False, load_depth=False)
+    images = ImageCache(ds_train.train_dir / cfg.dataset.image_dir, labels.frame_id, progress=ctx.progress)
+    val_sets = {}
+    val_path = lab_dir / f"labels_{cfg.dataset.val_split}.h5"
+    if val_path.exists():
+        vl = LabelSet.load(val_path)
+        val_sets["labels"] = (vl, ImageCache(ds_train.train_dir / cfg.dataset.image_dir, vl.frame_id))
+    if ctx.data.synthetic:
+        ds_val = KittiDataset(ctx.data.root, cfg.dataset.val_split, cfg.dataset, load_lidar=False, load_depth=False,
+                              synthetic=True)
+        val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress)
+    res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,
+                        progress=ctx.progress, val_sets=val_sets)
+    meta = {"crop_size": sec.crop_size, "enlarge": sec.enlarge, "mask_context": sec.mask_context,
+            "backbone": sec.backbone, "train_instances": len(labels), "epochs": sec.epochs,
+            "labels_file": train_path.name, "key": ctx.key, **res.model.meta}
+    res.model.meta = meta
+    _atomic_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
+    (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
+    last = res.history[-1] if res.history else {}
+    out = {"train_instances": len(labels), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
+           "resumed_from_epoch": res.resumed_from}
+    out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in last.items() if k != "epoch"})
+    return out
+
+
+STAGE = StageSpec(name="stage3_student", number=3, section="stage3", inputs=lambda cfg: ("stage2_labels",), run=run,
+                  title="crop NOCS student (ResNet, mask / NOCS / uncertainty / IoU-score heads)")

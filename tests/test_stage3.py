@@ -1,0 +1,391 @@
+"""Stage 3 (the crop NOCS student): crops, flips, backbone, TTA, score head, training, artifact round trip.
+
+Label files here are built from the exact analytic box world of tests/box_world.py (no stage 2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from box_world import BoxCar, p2_for, render_uv, write_label_h5, write_world
+from neurocs import geometry as geo
+from neurocs.config import load_config
+from neurocs.dataset import crop_pixel_centres, crop_window
+from neurocs.pipeline import DataSource, StageContext
+from neurocs.pnp import jacobian_wrt_t, solve_pnp_4dof
+from stage3_student.data import (CropParams, ImageCache, LabelSet, collate, flip_box, flip_p2, flip_window,
+                                 make_sample)
+from stage3_student.losses import crop_correspondences, pnp_on_batch
+from stage3_student.model import (Student, StudentPrediction, jacobian_map, load_pretrained_backbone, load_student,
+                                  resnet)
+
+torch.set_num_threads(2)
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+def _plain_render(P2, cars, W, H):
+    """Image of the cars on a flat grey background without noise (exactly mirror-symmetric scenes)."""
+    uv = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), -1)
+    nocs, ids, shade = render_uv(uv, P2, cars)
+    img = np.full((H, W, 3), 0.4)
+    for k, c in enumerate(cars):
+        m = ids == k + 1
+        img[m] = c.colour[None] * shade[m][:, None]
+    return (img * 255).round().astype(np.uint8), ids
+
+
+def _label_set(P2, cars, bbox_edges, row=0, map_size=48, enlarge=1.1) -> LabelSet:
+    """In-memory exact LabelSet of one car: maps rendered at the pixel centres of crop_window(bbox)."""
+    win = np.array(crop_window(bbox_edges, enlarge))
+    nocs, ids, _ = render_uv(crop_pixel_centres(win, (map_size, map_size)), P2, cars)
+    m = ids == row + 1
+    c = cars[row]
+    return LabelSet(path=Path("mem"), frame_id=np.array(["000000"]), row=np.array([row]), window=win[None],
+                    box=np.concatenate([c.dims, c.loc, [c.ry]])[None], bbox=np.asarray(bbox_edges, float)[None],
+                    P2=P2[None], nocs=np.where(m[..., None], nocs, 0).astype(np.float16)[None],
+                    mask=m.astype(np.uint8)[None])
+
+
+@pytest.fixture(scope="module")
+def box_world(tmp_path_factory):
+    """KITTI-layout analytic world (8 train + 3 val frames) with exact label files for both splits."""
+    root = tmp_path_factory.mktemp("boxworld")
+    world = write_world(root, 11, cars_per_frame=3, width=320, height=128, seed=3, val_frames=3)
+    fids = sorted(world)
+    lab = root / "labels"
+    lab.mkdir()
+    n_tr = write_label_h5(lab / "labels_train.h5", root, world, fids[:8], "train", map_size=48)
+    n_va = write_label_h5(lab / "labels_val.h5", root, world, fids[8:], "val", map_size=48)
+    assert n_tr >= 16 and n_va >= 4
+    return root, world, lab
+
+
+# ------------------------------------------------------------------------------------------- flips
+
+def test_flip_matches_mirrored_symmetric_car():
+    """A flipped crop of a (z-symmetric) box car at ry must equal the unflipped crop of the mirrored car at
+    (-x, y, z), pi - ry seen by the mirrored camera: image, mask, NOCS (o_z negated), window, P2 and box —
+    and the PnP on the flipped sample's exact NOCS must recover the flipped box."""
+    W, H = 320, 128
+    P2 = p2_for(W, H, 220.0)
+    car = BoxCar(np.array([1.5, 1.7, 4.2]), np.array([2.1, 1.65, 11.0]), 0.7, np.array([0.8, 0.3, 0.5]))
+    img_a, ids_a = _plain_render(P2, [car], W, H)
+    P2b = flip_p2(P2, W)
+    car_b = BoxCar(car.dims, car.loc * np.array([-1, 1, 1]), float(geo.flip_ry_horizontal(car.ry)), car.colour)
+    img_b, _ = _plain_render(P2b, [car_b], W, H)
+    # the mirrored world renders to the mirrored image (flip_p2 and the mirrored car are right)
+    assert np.abs(img_b.astype(int) - img_a[:, ::-1].astype(int)).max() <= 1
+    vv, uu = np.nonzero(ids_a == 1)
+    bb_a = np.array([uu.min(), vv.min(), uu.max() + 1.0, vv.max() + 1.0])          # pixel-edge box
+    bb_b = np.array([W - bb_a[2], bb_a[1], W - bb_a[0], bb_a[3]])
+    la, lb = _label_set(P2, [car], bb_a), _label_set(P2b, [car_b], bb_b)
+    params = CropParams(crop_size=32, enlarge=1.1)
+    sa = make_sample(img_a, la, 0, params, None, flip=True)
+    sb = make_sample(img_b, lb, 0, params, None, flip=False)
+    assert sa["flipped"] and not sb["flipped"]
+    np.testing.assert_array_equal(sa["window"], sb["window"])
+    np.testing.assert_allclose(sa["P2"], sb["P2"], atol=1e-9)
+    np.testing.assert_allclose(sa["box"], sb["box"], atol=1e-9)
+    assert np.abs(sa["crop"] - sb["crop"]).max() <= 2 / 255
+    np.testing.assert_allclose(sa["mask"], sb["mask"], atol=1e-6)
+    v = sa["nocs_valid"] & sb["nocs_valid"]
+    assert v.sum() > 200
+    err = np.abs(sa["nocs"] - sb["nocs"])[v].max()
+    assert err < 2e-3, f"flipped NOCS differs from the mirrored car's by {err}"
+    # without negating o_z the lateral axis would be wrong (the test can fail)
+    assert np.abs(sa["nocs"][..., 2] + sb["nocs"][..., 2])[v].mean() > 0.05
+    # geometry: PnP on the flipped sample's exact NOCS recovers (-x, y, z), pi - ry in the mirrored camera
+    p, b = crop_correspondences(sa["window"][None], sa["P2"][None], 32)
+    lhw = geo.dims_hwl_to_lhw(car.dims)
+    x = torch.from_numpy(sa["nocs"].reshape(1, -1, 3).astype(np.float64) * lhw)
+    m = torch.from_numpy(sa["nocs_valid"].reshape(1, -1).copy())
+    # only pixels whose mask is exactly 1 carry un-blended NOCS
+    m &= torch.from_numpy((sa["mask"].reshape(1, -1) > 0.999))
+    res = solve_pnp_4dof(x, torch.from_numpy(p.reshape(1, -1, 2)), torch.ones(1, 32 * 32), torch.from_numpy(b), m,
+                         generator=torch.Generator().manual_seed(0))
+    centre_b = geo.bottom_center_to_center(car_b.loc, car.dims)
+    assert np.abs(res.t[0].numpy() - centre_b).max() < 0.05
+    assert abs(float(geo.wrap_angle(res.yaw[0].item() - car_b.ry))) < 0.02
+
+
+def test_flip_helpers_are_involutions():
+    P2 = p2_for(320, 128, 220.0)
+    np.testing.assert_allclose(flip_p2(flip_p2(P2, 320), 320), P2, atol=1e-12)
+    _, b = geo.split_p2(P2)
+    _, b2 = geo.split_p2(flip_p2(P2, 320))
+    np.testing.assert_allclose(b2, b * [-1, 1, 1], atol=1e-12)
+    w = np.array([10, 5, 60, 40])
+    np.testing.assert_array_equal(flip_window(flip_window(w, 320), 320), w)
+    box = np.array([1.5, 1.7, 4.0, 2.0, 1.65, 12.0, 0.3])
+    np.testing.assert_allclose(flip_box(flip_box(box)), box, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------- crops
+
+def test_label_map_resampled_into_jittered_window_equals_exact_crop():
+    """The HDF5 map (over the 1.1-enlarged GT window) resampled into a jittered crop window agrees with the
+    exact NOCS rendered directly at that crop's pixel centres (box faces are linear in NOCS, so bilinear
+    resampling is exact inside a face; only silhouette / face-edge pixels differ)."""
+    W, H = 320, 128
+    P2 = p2_for(W, H, 220.0)
+    car = BoxCar(np.array([1.5, 1.7, 4.2]), np.array([-1.3, 1.65, 9.0]), -0.4, np.array([0.5, 0.5, 0.9]))
+    img, ids = _plain_render(P2, [car], W, H)
+    vv, uu = np.nonzero(ids == 1)
+    la = _label_set(P2, [car], [uu.min(), vv.min(), uu.max() + 1.0, vv.max() + 1.0], map_size=64)
+    params = CropParams(crop_size=48, enlarge=1.0, jitter_pos=0.1, jitter_scale=0.15)
+    meds = []
+    for seed in range(4):
+        s = make_sample(img, la, 0, params, np.random.default_rng(seed), flip=False)
+        exact, eids, _ = render_uv(crop_pixel_centres(s["window"], (48, 48)), P2, [car])
+        em = eids == 1
+        both = em & s["nocs_valid"]
+        assert (em ^ s["nocs_valid"]).sum() <= 0.08 * em.sum(), "resampled mask disagrees with the exact one"
+        e = np.abs(s["nocs"] - exact).max(-1)[both]
+        meds.append(np.median(e))
+        assert np.median(e) < 1e-3 and np.percentile(e, 75) < 4e-3, (np.median(e), np.percentile(e, 75))
+        # a half-pixel error of the crop transform would be detected: shift the exact sampling by 0.5 px
+        ex2, _, _ = render_uv(crop_pixel_centres(s["window"], (48, 48)) + 0.5, P2, [car])
+        assert np.median(np.abs(s["nocs"] - ex2).max(-1)[both]) > 2e-3
+    assert len(meds) == 4
+
+
+def test_mask_context_zeroes_outside_box():
+    img = np.full((100, 200, 3), 200, np.uint8)
+    m = Student(crop_size=32, enlarge=2.0, mask_context=True)
+    crops, wins = m.make_crops(img, np.array([[50.0, 30.0, 90.0, 60.0]]))
+    uv = crop_pixel_centres(wins[0], (32, 32))
+    inside = (uv[..., 0] >= 50) & (uv[..., 0] <= 90) & (uv[..., 1] >= 30) & (uv[..., 1] <= 60)
+    c = crops[0].permute(1, 2, 0).numpy()
+    assert inside.sum() > 50 and (~inside).sum() > 50
+    assert np.all(c[~inside] == 0) and np.allclose(c[inside], 200 / 255)
+
+
+# ------------------------------------------------------------------------------------------- backbone
+
+@pytest.mark.parametrize("name,params,chans", [
+    # torchvision parameter counts minus the fc layer (512*1000+1000 resp. 2048*1000+1000)
+    ("resnet18", 11_689_512 - 513_000, (64, 64, 128, 256, 512)),
+    ("resnet34", 21_797_672 - 513_000, (64, 64, 128, 256, 512)),
+    ("resnet50", 25_557_032 - 2_049_000, (64, 256, 512, 1024, 2048)),
+])
+def test_resnet_shapes_and_torchvision_names(name, params, chans):
+    net = resnet(name)
+    assert sum(p.numel() for p in net.parameters()) == params
+    feats = net(torch.zeros(2, 3, 64, 64))
+    assert [tuple(f.shape) for f in feats] == [(2, c, 64 // s, 64 // s) for c, s in zip(chans, (2, 4, 8, 16, 32))]
+    keys = set(net.state_dict())
+    for k in ("conv1.weight", "bn1.running_mean", "layer1.0.conv1.weight", "layer2.0.downsample.0.weight",
+              "layer2.0.downsample.1.running_var", "layer4.1.bn2.bias"):
+        assert k in keys, k
+    if name == "resnet50":
+        assert "layer3.5.conv3.weight" in keys and "layer1.0.downsample.0.weight" in keys
+    assert not any(k.startswith("fc.") for k in keys)
+
+
+def test_pretrained_loading_reports_missing(tmp_path):
+    src = resnet("resnet18")
+    sd = {k: v.clone() for k, v in src.state_dict().items()}
+    sd["fc.weight"] = torch.zeros(1000, 512)
+    sd["fc.bias"] = torch.zeros(1000)
+    torch.save(sd, tmp_path / "r18.pth")
+    dst = resnet("resnet18")
+    missing, unexpected = load_pretrained_backbone(dst, tmp_path / "r18.pth")
+    assert missing == [] and unexpected == []
+    assert torch.equal(dst.layer3[1].conv2.weight, src.layer3[1].conv2.weight)
+    del sd["layer4.1.conv2.weight"]
+    torch.save(sd, tmp_path / "r18b.pth")
+    with pytest.warns(UserWarning, match="missing"):
+        missing, _ = load_pretrained_backbone(resnet("resnet18"), tmp_path / "r18b.pth")
+    assert missing == ["layer4.1.conv2.weight"]
+    torch.save({"foo": torch.zeros(2)}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="none of its"):
+        load_pretrained_backbone(resnet("resnet18"), tmp_path / "bad.pth")
+
+
+# ------------------------------------------------------------------------------------------- TTA
+
+class _EquivariantStudent(Student):
+    """Exactly flip-equivariant by construction: fg, o_x, o_y, log_sigma from a conv with horizontally
+    symmetric kernels (out(flip x) = flip out(x)); o_z = h(x) - flip(h(flip x)), which is antisymmetric."""
+
+    def __init__(self):
+        super().__init__(crop_size=32, bf16=False)
+        g = torch.Generator().manual_seed(0)
+        self.k_sym = torch.randn(4, 3, 5, 5, generator=g)
+        self.k_sym = 0.5 * (self.k_sym + self.k_sym.flip(-1))
+        self.k_any = torch.randn(1, 3, 5, 5, generator=g)
+
+    def raw_maps(self, crops):
+        a = F.conv2d(crops, self.k_sym, padding=2)
+        h = F.conv2d(crops, self.k_any, padding=2)
+        oz = h - F.conv2d(crops.flip(3), self.k_any, padding=2).flip(3)
+        nocs = 0.5 * torch.tanh(torch.stack([a[:, 1], a[:, 2], oz[:, 0]], -1))
+        feat = F.avg_pool2d(crops.mean(1, keepdim=True).expand(-1, 64, -1, -1), 2)
+        return a[:, 0], nocs, a[:, 3].clamp(-7, 3), feat
+
+
+def test_tta_is_identity_for_an_equivariant_model():
+    m = _EquivariantStudent().eval()
+    x = torch.rand(3, 3, 32, 32, generator=torch.Generator().manual_seed(1))
+    p0, p1 = m.predict(x, tta_flip=False), m.predict(x, tta_flip=True)
+    for k in ("fg_prob", "nocs", "log_sigma", "weight"):
+        torch.testing.assert_close(getattr(p1, k), getattr(p0, k), atol=1e-5, rtol=1e-5)
+    assert p0.nocs[..., 2].abs().max() > 0.05      # o_z is not trivially zero
+
+
+def test_tta_averages_the_mapped_back_flip():
+    torch.manual_seed(0)
+    m = Student(crop_size=32, bf16=False).eval()
+    x = torch.rand(2, 3, 32, 32)
+    p, q, t = m.predict(x, False), m.predict(x.flip(3), False), m.predict(x, True)
+    qz = q.nocs.flip(2) * torch.tensor([1.0, 1.0, -1.0])
+    torch.testing.assert_close(t.nocs, 0.5 * (p.nocs + qz))
+    torch.testing.assert_close(t.fg_prob, 0.5 * (p.fg_prob + q.fg_prob.flip(2)))
+    assert (t.nocs - p.nocs).abs().max() > 1e-4     # a random model is not equivariant: TTA changes things
+    fg = t.fg_prob > 0.5
+    if fg.any(-1).any(-1).all():
+        torch.testing.assert_close((t.weight * fg).flatten(1).sum(1) / fg.flatten(1).sum(1), torch.ones(2))
+
+
+# ------------------------------------------------------------------------------------------- score head
+
+def test_score_head_gets_no_gradient_into_nocs_and_jacobian():
+    torch.manual_seed(0)
+    m = Student(crop_size=32, bf16=False)
+    x = torch.rand(2, 3, 32, 32)
+    pred = m(x)
+    nocs = pred.nocs.detach().clone().requires_grad_(True)
+    jac = torch.rand(2, 4, 32, 32, requires_grad=True)
+    p2 = dataclasses.replace(pred, nocs=nocs)
+    m.zero_grad()
+    s = m.predict_iou(p2, jac)
+    assert s.shape == (2,) and bool(((s >= 0) & (s <= 1)).all())
+    s.sum().backward()
+    assert nocs.grad is None and jac.grad is None
+    # through the model's own prediction: the score loss reaches the features / backbone, but not the
+    # NOCS, mask and uncertainty output rows of the last head layer
+    m.zero_grad()
+    pred = m(x)
+    m.predict_iou(pred, torch.rand(2, 4, 32, 32)).sum().backward()
+    w = m.head[-1].weight.grad
+    assert w is None or float(w.abs().sum()) == 0.0
+    assert float(m.backbone.conv1.weight.grad.abs().sum()) > 0   # (residual branches start at 0: zero-init BN)
+
+
+def test_jacobian_map_hand_checked_pixel():
+    # o = (0.25, -0.1, 0.2), size (l, h, w) = (4, 1.5, 2) -> x = (1, -0.15, 0.4); yaw 0; t = (1, 1.5, 10);
+    # b = (0.06, 0, 0): X = 2.06, Y = 1.35, Z = 10.4 ->
+    # du/dtx = 1/Z = 0.0961538, du/dtz = -X/Z^2 = -0.0190459, dv/dty = 0.0961538, dv/dtz = -Y/Z^2 = -0.0124815
+    nocs = torch.zeros(1, 4, 4, 3, dtype=torch.float64)
+    nocs[0, 2, 1] = torch.tensor([0.25, -0.1, 0.2])
+    J = jacobian_map(nocs, torch.tensor([[4.0, 1.5, 2.0]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
+                     torch.tensor([[1.0, 1.5, 10.0]], dtype=torch.float64), torch.tensor([0.06, 0.0, 0.0]))
+    assert J.shape == (1, 4, 4, 4)
+    np.testing.assert_allclose(J[0, :, 2, 1].numpy(), [0.0961538, -0.0190459, 0.0961538, -0.0124815], atol=2e-7)
+    # every pixel, at a non-zero yaw: the four non-zero entries of neurocs.pnp.jacobian_wrt_t
+    g = torch.Generator().manual_seed(0)
+    nocs = torch.rand(2, 8, 8, 3, generator=g, dtype=torch.float64) - 0.5
+    size = torch.tensor([[4.0, 1.5, 1.8], [3.8, 1.6, 1.7]], dtype=torch.float64)
+    yaw, t, b = torch.tensor([0.7, -2.0], dtype=torch.float64), torch.tensor([[2.0, 1.0, 15.0], [-3.0, 0.8, 25.0]], dtype=torch.float64), torch.tensor([0.06, 0.0, 0.003])
+    J = jacobian_map(nocs, size, yaw, t, b)
+    Jr = jacobian_wrt_t(nocs.reshape(2, 64, 3) * size[:, None], yaw, t, b.double())
+    torch.testing.assert_close(J[:, 0].reshape(2, 64), Jr[..., 0, 0])
+    torch.testing.assert_close(J[:, 1].reshape(2, 64), Jr[..., 0, 2])
+    torch.testing.assert_close(J[:, 2].reshape(2, 64), Jr[..., 1, 1])
+    torch.testing.assert_close(J[:, 3].reshape(2, 64), Jr[..., 1, 2])
+    assert float(Jr[..., 0, 1].abs().max()) == 0 and float(Jr[..., 1, 0].abs().max()) == 0
+
+
+def test_pnp_on_batch_with_exact_nocs_gives_high_iou(box_world):
+    """The PnP inside training, fed the exact NOCS (as a perfect prediction) of augmented (jittered,
+    flipped) samples, recovers the boxes: IoU near 1 without size noise."""
+    root, _, lab = box_world
+    L = LabelSet.load(lab / "labels_train.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    params = CropParams(crop_size=32, enlarge=1.0, jitter_pos=0.08, jitter_scale=0.1, flip_aug=True)
+    rng = np.random.default_rng(0)
+    big = np.argsort(L.bbox[:, 3] - L.bbox[:, 1])[-6:]
+    samples = [make_sample(imgs[L.frame_id[i]], L, i, params, rng, flip=bool(k % 2)) for k, i in enumerate(big)]
+    b = collate(samples)
+    solid = b.mask > 0.999
+    pred = StudentPrediction(fg_prob=solid.float(), nocs=b.nocs, weight=solid.float(), log_sigma=torch.zeros_like(b.mask),
+                             features=torch.zeros(len(b), 1, 16, 16))
+    tg = pnp_on_batch(pred, b, 0.0, rng, generator=torch.Generator().manual_seed(0))
+    assert tg.iou.shape == (6,) and tg.jac_map.shape == (6, 4, 32, 32)
+    assert float(tg.iou.min()) > 0.8, tg.iou
+
+
+# ------------------------------------------------------------------------------------------- training
+
+def _cfg(tmp_path, *extra):
+    return load_config(None, [f"run.runs_dir={tmp_path / 'runs'}", "run.device=cpu", "run.progress=false",
+                              "stage3.crop_size=32", "stage3.batch_size=8", "stage3.decoder_channels=32",
+                              "stage3.score_channels=32", "stage3.bf16=false", *extra])
+
+
+def test_tiny_training_reduces_the_loss(box_world, tmp_path):
+    from stage3_student.driver import build_student, compute_losses, pnp_options
+    from stage3_student.data import BatchLoader
+    root, _, lab = box_world
+    sec = _cfg(tmp_path, "stage3.photometric_aug=false", "stage3.jitter_pos=0", "stage3.jitter_scale=0",
+               "stage3.flip_aug=false").stage3
+    L = LabelSet.load(lab / "labels_train.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    torch.manual_seed(0)
+    m = build_student(sec)
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    batch = next(iter(BatchLoader(imgs, L, CropParams.from_config(sec, True), 8, prefetch=0)))
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(10):
+        terms, _ = compute_losses(m, batch, sec, rng, gen, pnp_options(sec))
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+        losses.append([float(t.detach()) for t in terms])
+    losses = np.array(losses)
+    print(losses)
+    assert losses[-3:, 0].mean() < 0.7 * losses[:3, 0].mean(), losses[:, 0]
+    assert losses[-3:, 2].mean() < losses[:3, 2].mean()     # the NOCS term itself falls
+
+
+def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
+    from stage3_student.driver import STAGE, train_student
+    root, _, lab = box_world
+    cfg = _cfg(tmp_path, "stage3.epochs=2")
+    work = tmp_path / "work"
+    work.mkdir()
+    ctx = StageContext(cfg=cfg, section=cfg.stage3, data=DataSource(root, root, "boxworld", False),
+                       inputs={"stage2_labels": lab}, work_dir=work, key="k3", device="cpu", progress=False)
+    # a kill after epoch 1 leaves a checkpoint; the rerun resumes from it
+    L = LabelSet.load(lab / "labels_train.h5")
+    with pytest.raises(KeyboardInterrupt):
+        train_student(cfg.stage3, L, ImageCache(root / "training" / "image_2", L.frame_id), work, stop_after_epoch=1)
+    assert (work / "checkpoint.pt").exists() and len((work / "metrics.jsonl").read_text().splitlines()) == 1
+    out = STAGE.run(ctx)
+    assert out["resumed_from_epoch"] == 1 and out["epochs"] == 2
+    lines = [json.loads(s) for s in (work / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1, 2]
+    for k in ("labels_nocs_err_cm_median", "labels_nocs_err_cm_p90", "labels_mask_iou", "labels_score_spearman"):
+        assert k in lines[-1]
+    assert np.isfinite(lines[-1]["labels_nocs_err_cm_median"])
+    st = load_student(work / "model.pt", "cpu")
+    assert (st.crop_size, st.enlarge, st.mask_context) == (32, 1.0, False)
+    assert st.meta["train_instances"] == len(L) and st.meta["crop_size"] == 32
+    img = ImageCache(root / "training" / "image_2", L.frame_id)[L.frame_id[0]]
+    crops, wins = st.make_crops(img, L.bbox[:3])
+    assert crops.shape == (3, 3, 32, 32) and wins.shape == (3, 4)
+    a = st.predict(crops, tta_flip=True)
+    st2 = load_student(work / "model.pt", "cpu")
+    b = st2.predict(crops, tta_flip=True)
+    for k in ("fg_prob", "nocs", "weight", "log_sigma", "features"):
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+    s = st2.predict_iou(b, torch.zeros(3, 4, 32, 32))
+    assert s.shape == (3,)
