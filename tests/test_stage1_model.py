@@ -478,3 +478,47 @@ def test_bad_inputs_raise():
         ShapeModel(deform="bogus")
     with pytest.raises(ValueError, match="dims_hwl"):
         rays_for_crop(P2, (0, 0, 10, 10), (2, 2), np.zeros(3), 0.0, [1.0, -1.0, 2.0])
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny workloads: one intra-op thread (2 threads on a busy 2-core machine were 6x slower)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_tiny_fit_sphere_occupancy(one_thread):
+    """End to end: rays + encoder + renderer + losses + Adam learn a sphere's silhouette in a few steps."""
+    torch.manual_seed(0)
+    model = ShapeModel(levels=(8, 16), feat_dim=2, num_bases=2, hidden=16, encoder_width=8, grid_init_std=0.1)
+    g = torch.Generator().manual_seed(1)
+    I, R = 2, 128
+    o = torch.tensor([0.0, 0.0, -2.0]).expand(I, R, 3)
+    tgt_pt = torch.rand(I, R, 3, generator=g) - 0.5
+    tgt_pt[..., 2] = 0.0
+    d = tgt_pt - o
+    d = d / d.norm(dim=-1, keepdim=True) * 0.25                     # 4 m per NOCS unit
+    # Target: 1 where the ray passes within 0.3 of the centre, else 0; a third unknown (-1, skipped).
+    t_star = -(o * d).sum(-1) / (d * d).sum(-1)
+    dist = (o + t_star[..., None] * d).norm(dim=-1)
+    target = (dist < 0.3).float()
+    target[:, ::3] = -1.0
+    crops = torch.rand(I, 4, 32, 32, generator=g)
+    opt = torch.optim.Adam(model.parameters(), lr=0.05)
+    first = None
+    for it in range(25):
+        lat = model.encode(crops, sample=True, generator=g)
+        out = render_instances(model, lat, o, d, n_samples=16, stratified=True, generator=g)
+        loss = losses.occupancy_loss(out.occupancy, target)
+        first = loss.item() if first is None else first
+        total = loss + 1e-3 * losses.kl_loss(lat.mu_shape, lat.logvar_shape)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    with torch.no_grad():
+        out = render_instances(model, model.encode(crops, sample=False), o, d, n_samples=16, stratified=False)
+        final = losses.occupancy_loss(out.occupancy, target).item()
+    print(f"occupancy loss {first:.4f} -> {final:.4f}")
+    assert first > 0.1 and final < 0.03, (first, final)
