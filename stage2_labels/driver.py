@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from neurocs import labels_h5
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.pipeline import StageContext, StageSpec
@@ -58,8 +59,9 @@ def run(ctx: StageContext) -> dict:
         ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=False, load_depth=False,
                           synthetic=False)
         out = ctx.work_dir / f"labels_{split}.h5"
-        if out.exists():     # finished before an interruption of a later split
-            metrics["splits"][split] = {"instances": None, "resumed_complete": True}
+        if out.exists():     # finished before an interruption of a later split: validate, keep
+            with labels_h5.open_label_file(out) as f:
+                metrics["splits"][split] = {"instances": int(len(f["row"])), "resumed": True}
         else:
             with torch.inference_mode():
                 st = write_label_file(out, ds, model, split=split, map_size=sec.map_size,
