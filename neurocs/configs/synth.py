@@ -14,7 +14,10 @@ class DetectorNoiseConfig:
 
     Per ground-truth car: detected with probability ``p = detect_prob * (1 - miss_occ_slope * occ_level)
     * (1 - miss_trunc_slope * trunc) * exp(-z / miss_depth_scale)``; each detection perturbs the 2D box,
-    the size, the direct depth, the projected centre and the yaw; scores follow the detection quality."""
+    the size, the direct depth, the projected centre and the yaw; scores follow the detection quality.
+    The defaults give Car AP40 (IoU 0.7) 3D easy / moderate / hard = 24.6 / 17.7 / 17.9 on the val split
+    of the default world (DID-M3D on KITTI val: 25.38 / 17.07 / 14.06); other detector seeds: moderate
+    15.1-18.8."""
     seed_offset: int = 7919                 # added to the world seed for the detector's random streams
     detect_prob: float = 0.97               # detection probability of an easy, near, unoccluded car
     miss_occ_slope: float = 0.15            # relative drop of detect_prob per occlusion level (0/1/2)
@@ -22,13 +25,13 @@ class DetectorNoiseConfig:
     miss_depth_scale: float = 150.0         # metres; detect_prob decays as exp(-z / this)
     min_height_px: float = 12.0             # cars whose GT 2D box is lower than this are never detected
     box2d_jitter: float = 0.04              # std of 2D box edges, as a fraction of box width / height
-    size_rel_std: float = 0.05              # std of the relative error of h, w, l
-    depth_abs_std: float = 0.15             # metres; direct-depth error std = abs + rel * z + quad * z^2
-    depth_rel_std: float = 0.035            # relative part of the direct-depth error std
-    depth_quad_std: float = 0.0004          # 1/metres; quadratic part of the direct-depth error std
+    size_rel_std: float = 0.04              # std of the relative error of h, w, l
+    depth_abs_std: float = 0.10             # metres; direct-depth error std = abs + rel * z + quad * z^2
+    depth_rel_std: float = 0.019            # relative part of the direct-depth error std
+    depth_quad_std: float = 0.0002          # 1/metres; quadratic part of the direct-depth error std
     depth_bias_rel: float = 0.0             # systematic relative depth bias (+ = too far)
     center_px_std: float = 1.5              # pixels; std of the projected 3D centre (u, v)
-    yaw_std: float = 0.08                   # radians; std of the yaw error (Laplace-like heavy tail below)
+    yaw_std: float = 0.06                   # radians; std of the Gaussian yaw error (outliers and flips below)
     yaw_outlier_prob: float = 0.05          # probability of a uniform random yaw
     yaw_flip_prob: float = 0.04             # probability of a pi flip (heading reversed)
     fp_per_frame: float = 0.6               # mean number of false positives per frame (Poisson)

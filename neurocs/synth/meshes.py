@@ -192,7 +192,7 @@ def icosphere(radius, subdiv, material, rng=None, bump=0.0) -> Mesh:
 
 
 def build_car(shape: CarShape, n_stations: int = 72, n_ring: int = 36) -> CarModel:
-    """Build the car mesh of ``shape`` (object frame, box-centred; see the module docstring)."""
+    """Build the car mesh of ``shape`` (object frame, box-centred; see the module docstring). n_ring even."""
     L, H, W = shape.length, shape.height, shape.width
     (nose_h, hood_h, deck_h, tail_h, u_ws0, u_roof0, u_roof1, u_deck0, u_wf, u_wr, tumble, clear,
      r) = shape.profile
@@ -234,6 +234,8 @@ def build_car(shape: CarShape, n_stations: int = 72, n_ring: int = 36) -> CarMod
     # ring (super-ellipse) around each station; j = 0 at +z side mid-height, counter-clockwise (z, up)
     th = np.linspace(0, 2 * np.pi, n_ring, endpoint=False)
     cz, sz = _spow(np.cos(th), 2 / 5.0), _spow(np.sin(th), 2 / 5.0)
+    mirror = (n_ring // 2 - np.arange(n_ring)) % n_ring  # theta -> pi - theta: z -> -z (exact symmetry)
+    cz, sz = (cz - cz[mirror]) / 2, (sz + sz[mirror]) / 2
     mid, half = (top + bot) / 2, (top - bot) / 2
     hgt = mid[:, None] + half[:, None] * sz[None, :]                    # [S, R] height above ground
     taper = 1 - tumble * np.clip((hgt - belt) / max(H - belt, 1e-3), 0, 1)

@@ -227,31 +227,35 @@ def surface(layout: Layout, hits: Hits, sel: np.ndarray, p: np.ndarray, dirs: np
 
 
 def _road_albedo(layout: Layout, lat, lon, m, a, road):
+    """Asphalt (with lane markings and a zebra crossing before an intersection) or ground on the road
+    plane; works on the subset ``road`` (bool) of the hits."""
     m = m.copy()
     a = a.copy()
+    idx = np.flatnonzero(road)
+    la, lo = lat[idx], lon[idx]
     lw, nl = layout.lane_width, layout.lanes
     inter = layout.intersection
-    in_x = np.zeros(len(lat), bool) if inter is None else (lon > inter[0]) & (lon < inter[1])
-    asphalt = road & ((np.abs(lat) <= layout.road_half + 0.01) | in_x)
-    ground = road & ~asphalt
-    noise = value_noise(lat * 1.3, lon * 0.7) * 0.6 + value_noise(lat * 7, lon * 7) * 0.4
-    a[asphalt] = layout.asphalt * (0.85 + 0.3 * noise[asphalt])[:, None]
-    m[ground] = M.GROUND
-    a[ground] = _ALBEDO[M.GROUND] * (0.7 + 0.6 * noise[ground])[:, None]
-    mark = np.zeros(len(lat), bool)
-    dash = np.mod(lon, 9.0) < 3.0
+    in_x = np.zeros(len(la), bool) if inter is None else (lo > inter[0]) & (lo < inter[1])
+    ala = np.abs(la)
+    asphalt = (ala <= layout.road_half + 0.01) | in_x
+    noise = value_noise(la * 1.3, lo * 0.7) * 0.6 + value_noise(la * 7, lo * 7) * 0.4
+    ra = np.where(asphalt[:, None], layout.asphalt[None], _ALBEDO[M.GROUND][None]) * np.where(
+        asphalt, 0.85 + 0.3 * noise, 0.7 + 0.6 * noise)[:, None]
+    rm = np.where(asphalt, M.ROAD, M.GROUND).astype(np.int8)
+    mark = ala < 0.07
+    dash = np.mod(lo, 9.0) < 3.0
     for kk in range(1, nl):
-        mark |= (np.abs(np.abs(lat) - kk * lw) < 0.06) & dash
-    mark |= np.abs(lat) < 0.07
+        mark |= (np.abs(ala - kk * lw) < 0.06) & dash
     if layout.road_half > nl * lw + 0.5:
-        mark |= np.abs(np.abs(lat) - nl * lw) < 0.075
+        mark |= np.abs(ala - nl * lw) < 0.075
     mark &= ~in_x
     if inter is not None:  # zebra crossing before the intersection
-        zebra = (lon > inter[0] - 4.0) & (lon < inter[0] - 1.0) & (np.mod(lat, 1.0) < 0.5) & (np.abs(lat) < nl * lw)
-        mark |= zebra
+        mark |= (lo > inter[0] - 4.0) & (lo < inter[0] - 1.0) & (np.mod(la, 1.0) < 0.5) & (ala < nl * lw)
     mark &= asphalt
-    m[mark] = M.MARKING
-    a[mark] = _ALBEDO[M.MARKING] * (0.85 + 0.15 * noise[mark])[:, None]
+    rm[mark] = M.MARKING
+    ra[mark] = _ALBEDO[M.MARKING] * (0.85 + 0.15 * noise[mark])[:, None]
+    m[idx] = rm
+    a[idx] = ra
     return m, a
 
 
@@ -281,9 +285,12 @@ def render_camera(layout: Layout, scene, gmap, origin, dirs, rng, noise_std, blu
     p = origin + hits.t[sel, None] * dirs[sel]
     surf = surface(layout, hits, sel, p, dirs[sel])
     # sun shadows: one more cast from the hit points towards the sun
-    sh = cast(scene, gmap, p + surf.normal * 0.02, np.broadcast_to(layout.sun, p.shape))
-    lit = (sh.obj < 0).astype(np.float64)
-    ndl = np.clip(surf.normal @ layout.sun, 0, None) * lit
+    ndl = np.clip(surf.normal @ layout.sun, 0, None)
+    lit = np.zeros(len(sel))
+    front = np.flatnonzero(ndl > 0)  # only surfaces facing the sun can be lit: cast shadow rays for those
+    sh = cast(scene, gmap, p[front] + surf.normal[front] * 0.02, np.broadcast_to(layout.sun, (len(front), 3)))
+    lit[front] = sh.obj < 0
+    ndl *= lit
     up = -surf.normal[:, 1]
     sky_avg = 0.5 * (layout.sky_top + layout.sky_horizon)
     sun_col = np.array([1.0, 0.96, 0.88])

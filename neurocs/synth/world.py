@@ -42,12 +42,17 @@ class ExactFrame:
     amodal: np.ndarray    # [n_rows, H, W] bool unoccluded mask of each label row
 
 
-def world_identity(cfg: SynthConfig) -> str:
-    """Stable hash of the config (incl. seed and the detector) and the generator version."""
+def content_config(cfg: SynthConfig) -> dict:
+    """The config as plain data without the fields that do not change the files (workers)."""
     d = asdict(cfg)
     for k in _NON_CONTENT_FIELDS:
         d.pop(k, None)
-    s = json.dumps({"version": GENERATOR_VERSION, "config": d}, sort_keys=True, separators=(",", ":"))
+    return d
+
+
+def world_identity(cfg: SynthConfig) -> str:
+    """Stable hash of the config (incl. seed and the detector) and the generator version."""
+    s = json.dumps({"version": GENERATOR_VERSION, "config": content_config(cfg)}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(s.encode()).hexdigest()[:16]
 
 
@@ -108,6 +113,7 @@ class FrameResult:
     n_cars: int       # labelled cars
     n_rows: int       # label rows
     n_points: int     # Lidar points
+    n_rays: int       # rays cast (camera, shadows, Lidar, amodal)
 
 
 def _occlusion_level(frac: float) -> int:
@@ -139,6 +145,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
     instance = np.zeros((IMAGE_H, IMAGE_W), np.int32)
     amodal = []
     kins = []
+    n_rays = 2 * IMAGE_H * IMAGE_W + len(ldirs)
     for row, i in enumerate(cand):
         o = layout.objects[i]
         loc = G.center_to_bottom_center(o.center, o.dims_hwl)
@@ -150,6 +157,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
         trunc = float(np.clip(1 - area_in / max(area_full, 1e-9), 0, 1))
         vis = cam.obj == i
         amo = R.amodal_mask(o, origin, dirs_img, full) | vis
+        n_rays += int((min(full[2], IMAGE_W - 1) - max(full[0], 0) + 1) * (min(full[3], IMAGE_H - 1) - max(full[1], 0) + 1))
         occ = _occlusion_level(vis.sum() / max(amo.sum(), 1))
         instance[vis] = row + 1
         amodal.append(amo)
@@ -174,7 +182,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
         "shape": np.array([IMAGE_H, IMAGE_W], np.int64), "nocs": nocs, "instance": instance, "depth": cam.depth,
         "amodal_bits": np.packbits(amo_arr, axis=1)})
     n_cars = sum(1 for t in rows["type"] if t == "Car")
-    return FrameResult(fid, kins, n_cars, len(cand), len(pts))
+    return FrameResult(fid, kins, n_cars, len(cand), len(pts), n_rays)
 
 
 def _worker(args):
@@ -242,8 +250,8 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
         shutil.rmtree(out_dir)
     os.replace(part, out_dir)
     K.atomic_write_text(out_dir / "world.json", json.dumps(
-        {"identity": world_identity(cfg), "generator_version": GENERATOR_VERSION, "config": asdict(cfg),
-         "counts": counts}, indent=1, sort_keys=True) + "\n")
+        {"identity": world_identity(cfg), "generator_version": GENERATOR_VERSION, "config": content_config(cfg),
+         "counts": counts, "rays": sum(r.n_rays for r in results)}, indent=1, sort_keys=True) + "\n")
 
 
 def is_complete(root: Path, cfg: SynthConfig | None = None) -> bool:
