@@ -36,7 +36,7 @@ def stage_split(cfg: SynthConfig, index: int = 0) -> dict:
     t["camera"] = pt() - t0
     t0 = pt()
     ld = R.lidar_dirs(cfg.lidar_beams, cfg.lidar_elev_min, cfg.lidar_elev_max, cfg.lidar_az_step, cfg.lidar_az_half_fov)
-    R.render_lidar(lay, sc, g, c, lidar_pose(c), ld, cfg, np.random.default_rng(0))
+    R.render_lidar(lay, sc, g, lidar_pose(c), ld, cfg, np.random.default_rng(0))
     t["lidar"] = pt() - t0
     t0 = pt()
     R.depth_completion(cam.depth, cfg, np.random.default_rng(0))

@@ -68,6 +68,15 @@ def test_identity():
         dataclasses.replace(CFG, detector=dataclasses.replace(CFG.detector, yaw_std=0.2)))
 
 
+def test_bad_config_names_the_field(tmp_path):
+    with pytest.raises(ValueError, match="cars_min"):
+        generate_world(dataclasses.replace(CFG, cars_min=5, cars_max=2), tmp_path / "w", progress=False)
+    with pytest.raises(ValueError, match="val_fraction"):
+        generate_world(dataclasses.replace(CFG, val_fraction=1.5), tmp_path / "w", progress=False)
+    with pytest.raises(K.KittiFormatError, match="000099"):
+        read_exact(tmp_path, "000099")
+
+
 def test_calib_is_kittis():
     real = K.read_calib(FIXTURE_CALIB)
     ours = kitti_calib()

@@ -89,6 +89,17 @@ def cast(scene, gmap: np.ndarray, origin: np.ndarray, dirs: np.ndarray) -> Hits:
                 out["primitive_uvs"].numpy().astype(np.float64), out["primitive_normals"].numpy().astype(np.float64))
 
 
+def apply3(x: np.ndarray, M: np.ndarray, t=None) -> np.ndarray:
+    """``x @ M.T (+ t)`` for tall x [N, 3] by columns (OpenBLAS is slow on N x 3 by 3 x 3 products)."""
+    out = x[:, :1] * M[:, 0] + x[:, 1:2] * M[:, 1] + x[:, 2:3] * M[:, 2]
+    return out if t is None else out + t
+
+
+def dot3(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``x @ v`` for x [N, 3], v [3]."""
+    return x[:, 0] * v[0] + x[:, 1] * v[1] + x[:, 2] * v[2]
+
+
 def _hash01(*ints) -> np.ndarray:
     """Deterministic pseudo-random numbers in [0, 1) from integer lattice coordinates."""
     h = np.zeros(np.broadcast(*ints).shape, np.uint64)
@@ -164,7 +175,7 @@ def surface(layout: Layout, hits: Hits, sel: np.ndarray, p: np.ndarray, dirs: np
         m = o.material[pr]
         if o.kind == "car":
             po = G.cam_to_obj(pk, o.center, o.ry)
-            no = nk @ G.yaw_to_rotation(o.ry)  # R^T n, row-wise
+            no = apply3(nk, G.yaw_to_rotation(o.ry).T)  # R^T n
             nocs[k] = G.obj_to_nocs(po, o.dims_hwl)
             m = M.car_materials(o.car, po, no, pr)
             a = _ALBEDO[m]
@@ -285,34 +296,39 @@ def render_camera(layout: Layout, scene, gmap, origin, dirs, rng, noise_std, blu
     p = origin + hits.t[sel, None] * dirs[sel]
     surf = surface(layout, hits, sel, p, dirs[sel])
     # sun shadows: one more cast from the hit points towards the sun
-    ndl = np.clip(surf.normal @ layout.sun, 0, None)
+    ndl = np.clip(dot3(surf.normal, layout.sun), 0, None)
     lit = np.zeros(len(sel))
     front = np.flatnonzero(ndl > 0)  # only surfaces facing the sun can be lit: cast shadow rays for those
     sh = cast(scene, gmap, p[front] + surf.normal[front] * 0.02, np.broadcast_to(layout.sun, (len(front), 3)))
     lit[front] = sh.obj < 0
     ndl *= lit
-    up = -surf.normal[:, 1]
-    sky_avg = 0.5 * (layout.sky_top + layout.sky_horizon)
-    sun_col = np.array([1.0, 0.96, 0.88])
-    col = surf.albedo * (0.18 + 0.55 * sky_avg[None] * (0.6 + 0.4 * up[:, None]) + 0.95 * sun_col * ndl[:, None])
-    d = dirs[sel]
-    half = layout.sun[None] - d
-    half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
-    spec = np.clip(np.einsum("ij,ij->i", surf.normal, half), 0, 1)
-    shiny = np.isin(surf.material, [M.PAINT, M.GLASS, M.WINDOW, M.RIM])
-    col += (shiny * lit * 0.6 * spec ** 60)[:, None]
-    refl = np.isin(surf.material, [M.GLASS, M.WINDOW])
-    if refl.any():
-        r = d[refl] - 2 * np.einsum("ij,ij->i", d[refl], surf.normal[refl])[:, None] * surf.normal[refl]
-        col[refl] += 0.3 * sky_colour(layout, r)
-    paint = surf.material == M.PAINT
-    if paint.any():
-        r = d[paint] - 2 * np.einsum("ij,ij->i", d[paint], surf.normal[paint])[:, None] * surf.normal[paint]
-        fres = 0.04 + 0.2 * (1 - np.clip(-np.einsum("ij,ij->i", d[paint], surf.normal[paint]), 0, 1)) ** 5
-        col[paint] += fres[:, None] * sky_colour(layout, r)
+    f32 = np.float32
+    nrm = surf.normal.astype(f32)
+    up = -nrm[:, 1]
+    sky_avg = (0.5 * (layout.sky_top + layout.sky_horizon)).astype(f32)
+    sun_col = np.array([1.0, 0.96, 0.88], f32) * f32(0.95)
+    light = f32(0.18) + (f32(0.55) * sky_avg)[None] * (f32(0.6) + f32(0.4) * up)[:, None]
+    light += sun_col[None] * ndl.astype(f32)[:, None]
+    col = surf.albedo.astype(f32) * light
+    # specular highlights on lit shiny surfaces; sky reflections on glass and (Fresnel-weighted) paint
+    shiny = np.flatnonzero(np.isin(surf.material, [M.PAINT, M.GLASS, M.WINDOW, M.RIM]) & (lit > 0))
+    if len(shiny):
+        half = layout.sun[None] - dirs[sel[shiny]]
+        half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
+        spec = np.clip(np.einsum("ij,ij->i", surf.normal[shiny], half), 0, 1)
+        col[shiny] += (0.6 * spec ** 60)[:, None].astype(f32)
+    for mats, kind in (([M.GLASS, M.WINDOW], "glass"), ([M.PAINT], "paint")):
+        idx = np.flatnonzero(np.isin(surf.material, mats))
+        if not len(idx):
+            continue
+        d, n = dirs[sel[idx]], surf.normal[idx]
+        dn = np.einsum("ij,ij->i", d, n)
+        r = d - 2 * dn[:, None] * n
+        w = np.full(len(idx), 0.3) if kind == "glass" else 0.04 + 0.2 * (1 - np.clip(-dn, 0, 1)) ** 5
+        col[idx] += (w[:, None] * sky_colour(layout, r)).astype(f32)
     # haze with distance
-    fog = 1 - np.exp(-hits.t[sel] / 400.0)
-    col += (layout.sky_horizon[None] - col) * fog[:, None]
+    fog = (1 - np.exp(-hits.t[sel] / 400.0)).astype(f32)
+    col += (layout.sky_horizon.astype(f32)[None] - col) * fog[:, None]
     img = np.empty((len(dirs), 3), np.float32)
     sky = np.flatnonzero(hits.obj < 0)
     img[sky] = sky_colour(layout, dirs[sky])
@@ -359,9 +375,10 @@ def lidar_dirs(beams, elev_min, elev_max, az_step, az_half) -> np.ndarray:
     return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
 
 
-def render_lidar(layout: Layout, scene, gmap, calib, pose, dirs_velo, cfg, rng) -> np.ndarray:
-    """Lidar scan [N, 4] float32 (x, y, z, reflectance) in the Lidar frame."""
-    d = dirs_velo @ pose.R_velo_to_rect.T
+def render_lidar(layout: Layout, scene, gmap, pose, dirs_velo, cfg, rng) -> np.ndarray:
+    """Lidar scan [N, 4] float32 (x, y, z, reflectance) in the Lidar frame. pose: calib.LidarPose;
+    dirs_velo [M, 3] Lidar-frame unit directions (lidar_dirs); cfg: SynthConfig (lidar_* fields)."""
+    d = apply3(dirs_velo, pose.R_velo_to_rect)
     hits = cast(scene, gmap, pose.origin_rect, d)
     sel = np.flatnonzero((hits.obj >= 0) & (hits.t < cfg.lidar_max_range))
     t = hits.t[sel]
@@ -378,7 +395,8 @@ def render_lidar(layout: Layout, scene, gmap, calib, pose, dirs_velo, cfg, rng) 
     tn = t + rng.normal(0, cfg.lidar_range_std, len(sel))
     refl = _REFLECT[surf.material] * (0.6 + 0.8 * lum) * np.sqrt(cosi) + rng.normal(0, 0.02, len(sel))
     pts = pose.origin_rect + tn[:, None] * d[sel]
-    velo = G.rect_to_velo(pts[keep], calib.R0_rect, calib.Tr_velo_to_cam)
+    # rect -> velo (geometry.rect_to_velo, by columns): x_velo = R^T (x_rect - o), R = R0 Tr[:, :3]
+    velo = apply3(pts[keep] - pose.origin_rect, pose.R_velo_to_rect.T)
     return np.column_stack([velo, np.clip(refl[keep], 0, 1)]).astype(np.float32)
 
 

@@ -11,6 +11,7 @@ import hashlib
 import io
 import json
 import multiprocessing as mp
+import operator
 import os
 import shutil
 import zipfile
@@ -116,6 +117,26 @@ class FrameResult:
     n_rays: int       # rays cast (camera, shadows, Lidar, amodal)
 
 
+def validate_config(cfg: SynthConfig) -> None:
+    """Raise ValueError naming the field when the config cannot describe a world."""
+    checks = [
+        ("frames", cfg.frames >= 1, "must be >= 1"),
+        ("val_fraction", 0.0 <= cfg.val_fraction <= 1.0, "must be in [0, 1]"),
+        ("cars_min", 0 <= cfg.cars_min <= cfg.cars_max, "must satisfy 0 <= cars_min <= cars_max"),
+        ("dist_min", 0.5 < cfg.dist_min < cfg.dist_max, "must satisfy 0.5 < dist_min < dist_max"),
+        ("lanes_each_way", cfg.lanes_each_way >= 1, "must be >= 1"),
+        ("lidar_beams", cfg.lidar_beams >= 1, "must be >= 1"),
+        ("lidar_az_step", cfg.lidar_az_step > 0, "must be > 0"),
+        ("lidar_elev_min", cfg.lidar_elev_min < cfg.lidar_elev_max, "must be below lidar_elev_max"),
+        ("completion_edge_px", cfg.completion_edge_px >= 0, "must be >= 0"),
+        ("workers", cfg.workers >= 1, "must be >= 1"),
+        ("detector.detect_prob", 0.0 <= cfg.detector.detect_prob <= 1.0, "must be in [0, 1]"),
+    ]
+    bad = [f"synth.{k} = {operator.attrgetter(k)(cfg)}: {msg}" for k, ok, msg in checks if not ok]
+    if bad:
+        raise ValueError("invalid synthetic-world config: " + "; ".join(bad))
+
+
 def _occlusion_level(frac: float) -> int:
     return 0 if frac >= OCCLUSION_THRESHOLDS[0] else (1 if frac >= OCCLUSION_THRESHOLDS[1] else 2)
 
@@ -133,7 +154,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
     pose = lidar_pose(calib)
     ldirs = R.lidar_dirs(cfg.lidar_beams, cfg.lidar_elev_min, cfg.lidar_elev_max, cfg.lidar_az_step,
                          cfg.lidar_az_half_fov)
-    pts = R.render_lidar(layout, scene, gmap, calib, pose, ldirs, cfg, np.random.default_rng([cfg.seed, index, 3]))
+    pts = R.render_lidar(layout, scene, gmap, pose, ldirs, cfg, np.random.default_rng([cfg.seed, index, 3]))
     completion = R.depth_completion(cam.depth, cfg, np.random.default_rng([cfg.seed, index, 4]))
 
     # ---- labels: labelled objects with visible pixels, ordered near to far
@@ -215,8 +236,7 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    if cfg.frames < 1:
-        raise ValueError(f"SynthConfig.frames must be >= 1, got {cfg.frames}")
+    validate_config(cfg)
     part = out_dir.parent / f".{out_dir.name}.partial"
     if part.exists():
         shutil.rmtree(part)
