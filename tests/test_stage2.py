@@ -401,3 +401,29 @@ def test_inspect_registered_in_cli():
     from neurocs.cli import main
     res = CliRunner().invoke(main, ["inspect", "--help"])
     assert res.exit_code == 0 and "--frame-coords" in res.output
+
+
+def test_resume_after_sigkill(world, tmp_path):
+    """A real kill (SIGKILL right after the 2nd batch was flushed) leaves a partial file that resumes to the
+    same arrays as an uninterrupted run."""
+    import os
+    import subprocess
+    import sys
+    script = (
+        "import os, signal, sys\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from pathlib import Path\n"
+        "import test_stage2 as T\n"
+        "kill = lambda k: os.kill(os.getpid(), signal.SIGKILL) if k == 2 else None\n"
+        f"T._write(Path({str(world)!r}), Path({str(tmp_path / 'labels_train.h5')!r}), T._model(), on_batch=kill)\n")
+    p = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).parents[1], capture_output=True)
+    assert p.returncode == -9, p.stderr.decode()[-2000:]
+    part = partial_path(tmp_path / "labels_train.h5")
+    with h5py.File(part, "r") as f:
+        assert f["done"][...].sum() == 4
+    st = _write(world, tmp_path / "labels_train.h5", _model())
+    assert st.resumed and st.rendered == 1
+    _write(world, tmp_path / "full.h5", _model())
+    with labels_h5.open_label_file(tmp_path / "full.h5") as a, labels_h5.open_label_file(tmp_path / "labels_train.h5") as b:
+        for k in ("window", "box", "nocs", "occupancy", "mask", "rgb", "done"):
+            assert np.array_equal(a[k][...], b[k][...]), k
