@@ -91,6 +91,13 @@ class ImageCache:
         for fid in tqdm(sorted(set(frame_ids)), desc="decode images", disable=not progress, leave=False):
             self.images[fid] = kitti.read_image(self.image_dir / f"{fid}.png")
 
+    @classmethod
+    def from_arrays(cls, image_dir: str | Path, images: dict[str, np.ndarray]) -> "ImageCache":
+        """A cache of images already in memory (fid -> [H, W, 3] uint8)."""
+        c = cls(image_dir, [])
+        c.images = dict(images)
+        return c
+
     def __getitem__(self, fid: str) -> np.ndarray:
         try:
             return self.images[fid]

@@ -94,8 +94,7 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
     evaluation crops use, so no resampling error enters the reference."""
     from tqdm import tqdm
     fids, rows, wins, boxes, bboxes, P2s, nocs, masks = [], [], [], [], [], [], [], []
-    cache = ImageCache.__new__(ImageCache)
-    cache.image_dir, cache.images = ds.train_dir / ds.cfg.image_dir, {}
+    imgs: dict[str, np.ndarray] = {}
     for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
         fr = ds.frame(fid)
         if fr.exact is None:
@@ -103,7 +102,7 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
         rs = ds.instance_rows(fr.labels)
         if len(rs) == 0:
             continue
-        cache.images[fid] = fr.image
+        imgs[fid] = fr.image
         L = fr.labels
         for r in rs:
             win = crop_window(L.bbox[r], enlarge)
@@ -119,7 +118,7 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
         raise ValueError(f"{ds.root}: split {ds.split} has no instances for the exact evaluation")
     ls = LabelSet(path=ds.root / "exact", frame_id=np.array(fids), row=np.array(rows), window=np.array(wins),
                   box=np.array(boxes), bbox=np.array(bboxes), P2=np.array(P2s), nocs=np.stack(nocs), mask=np.stack(masks))
-    return ls, cache
+    return ls, ImageCache.from_arrays(ds.train_dir / ds.cfg.image_dir, imgs)
 
 
 @torch.no_grad()

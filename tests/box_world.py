@@ -167,3 +167,42 @@ def write_label_h5(path: Path, root: Path, world: dict, fids, split: str, map_si
     mark_complete(f)
     f.close()
     return len(items)
+
+
+def write_exact_label_h5_from_world(path: Path, root: Path, split: str, dataset_cfg=None, map_size: int = 64,
+                                    enlarge: float = 1.1, progress: bool = False) -> int:
+    """Label file of a generated synthetic world (neurocs.synth) from its *exact* NOCS / visible masks:
+    per instance, KittiDataset.frame_instances gives the native-resolution exact maps over the window,
+    resized (nearest) to map_size x map_size. Stands in for stage 2 when testing stage 3."""
+    from tqdm import tqdm
+    from neurocs.dataset import KittiDataset, crop_resize
+    ds = KittiDataset(root, split, dataset_cfg, load_lidar=False, load_depth=False, synthetic=True)
+    views = []
+    for fid in tqdm(ds.frame_ids, desc=f"exact labels {split}", disable=not progress):
+        fr = ds.frame(fid)
+        for v in ds.frame_instances(fr, enlarge):
+            views.append(v)
+    f = create_label_file(path, len(views), map_size, split, "exact", "exact: synthetic world")
+    S = (map_size, map_size)
+    for i, v in enumerate(views):
+        x0, y0, x1, y1 = v.window
+        full = (0, 0, x1 - x0, y1 - y0)
+        m = crop_resize(v.exact_mask.astype(np.uint8), full, S, nearest=True).astype(bool)
+        nocs = crop_resize(v.exact_nocs, full, S, nearest=True)
+        f["frame_id"][i] = v.frame_id.encode()
+        f["row"][i] = v.row
+        f["window"][i] = v.window
+        f["box"][i] = np.concatenate([v.dims, v.loc, [v.ry]])
+        f["bbox"][i] = v.bbox
+        f["truncated"][i] = v.truncated
+        f["occluded"][i] = v.occluded
+        f["difficulty"][i] = v.difficulty
+        f["P2"][i] = v.P2
+        f["nocs"][i] = np.where(m[..., None], nocs, 0).astype(np.float16)
+        f["occupancy"][i] = m.astype(np.float16)
+        f["mask"][i] = m.astype(np.uint8)
+        f["rgb"][i] = crop_resize(v.image, full, S)
+        f["done"][i] = True
+    mark_complete(f)
+    f.close()
+    return len(views)

@@ -344,14 +344,13 @@ def test_tiny_training_reduces_the_loss(box_world, tmp_path):
     batch = next(iter(BatchLoader(imgs, L, CropParams.from_config(sec, True), 8, prefetch=0)))
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     losses = []
-    for _ in range(10):
+    for _ in range(8):
         terms, _ = compute_losses(m, batch, sec, rng, gen, pnp_options(sec))
         opt.zero_grad()
         terms.total.backward()
         opt.step()
         losses.append([float(t.detach()) for t in terms])
     losses = np.array(losses)
-    print(losses)
     assert losses[-3:, 0].mean() < 0.7 * losses[:3, 0].mean(), losses[:, 0]
     assert losses[-3:, 2].mean() < losses[:3, 2].mean()     # the NOCS term itself falls
 
