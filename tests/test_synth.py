@@ -304,3 +304,27 @@ def test_preview(world, tmp_path):
     write_preview(world, out, _ids(world)[:2])
     img = K.read_image(out)
     assert img.shape[0] > 4 * IMAGE_H and img.shape[1] == IMAGE_W
+
+
+def test_open3d_barycentric_convention():
+    """Smooth shading assumes open3d's hit = (1 - u - v) v0 + u v1 + v v2 (float32 precision)."""
+    from neurocs.synth import render as R
+    from neurocs.synth.scene import sample_layout
+    from neurocs.synth.world import _pixel_rays
+    o, d = _pixel_rays()
+    lay = sample_layout(CFG, np.random.default_rng([0, 2, 1]), kitti_calib().P2)
+    scene, gmap = R.build_scene(lay.objects)
+    hits = R.cast(scene, gmap, o, d)
+    checked = 0
+    for i, ob in enumerate(lay.objects):
+        sel = np.flatnonzero(hits.obj == i)
+        if ob.kind != "car" or not len(sel):
+            continue
+        p = o + hits.t[sel, None] * d[sel]
+        tri = ob.triangles[hits.prim[sel]]
+        uv = hits.bary[sel].astype(np.float64)
+        q = (1 - uv[:, :1] - uv[:, 1:]) * ob.vertices[tri[:, 0]] + uv[:, :1] * ob.vertices[tri[:, 1]] \
+            + uv[:, 1:] * ob.vertices[tri[:, 2]]
+        assert np.abs(q - p).max() < 2e-4
+        checked += len(sel)
+    assert checked > 100

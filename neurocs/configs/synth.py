@@ -15,9 +15,9 @@ class DetectorNoiseConfig:
     Per ground-truth car: detected with probability ``p = detect_prob * (1 - miss_occ_slope * occ_level)
     * (1 - miss_trunc_slope * trunc) * exp(-z / miss_depth_scale)``; each detection perturbs the 2D box,
     the size, the direct depth, the projected centre and the yaw; scores follow the detection quality.
-    The defaults give Car AP40 (IoU 0.7) 3D easy / moderate / hard = 24.6 / 17.7 / 17.9 on the val split
-    of the default world (DID-M3D on KITTI val: 25.38 / 17.07 / 14.06); other detector seeds: moderate
-    15.1-18.8."""
+    The defaults give Car AP40 (IoU 0.7) 3D easy / moderate / hard = 24.8 / 16.5 / 16.4 (BEV moderate 21.1)
+    on the val split of the default world (DID-M3D on KITTI val: 25.38 / 17.07 / 14.06); with other
+    detector seeds the moderate figure ranged 16.3-20.0."""
     seed_offset: int = 7919                 # added to the world seed for the detector's random streams
     detect_prob: float = 0.97               # detection probability of an easy, near, unoccluded car
     miss_occ_slope: float = 0.15            # relative drop of detect_prob per occlusion level (0/1/2)
@@ -53,6 +53,7 @@ class SynthConfig:
     dist_max: float = 60.0                  # metres; farthest car centre (camera z)
     parked_fraction: float = 0.3            # fraction of cars parked along the kerbs
     crossing_fraction: float = 0.12         # fraction of cars crossing (needs an intersection in the frame)
+    queue_prob: float = 0.5                 # probability that a car joins a parked row / traffic queue if one exists
     intersection_prob: float = 0.35         # probability that a frame has a cross street
     lanes_each_way: int = 2                 # driving lanes per direction
     lane_width: float = 3.5                 # metres

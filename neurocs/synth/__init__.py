@@ -8,7 +8,8 @@ Layout written by :func:`generate_world`::
     <root>/training/velodyne/NNNNNN.bin     float32 x4, Lidar frame, 64 beams, +-50 deg azimuth
     <root>/training/depth_dense/NNNNNN.png  uint16 m*256 simulated depth completion
     <root>/training/instance_2/NNNNNN.png   uint16: 0 background, k = label row k + 1 (visible pixels)
-    <root>/training/kins/instances.json     KINS-style COCO json (i_segm visible, a_segm amodal)
+    <root>/training/kins/instances.json     KINS-style COCO json (i_segm visible, a_segm amodal; label_row,
+                                            layer_order = rank by distance = label row)
     <root>/ImageSets/train.txt, val.txt
     <root>/exact/NNNNNN.npz                 exact NOCS, instance ids, depth, amodal masks (read_exact)
     <root>/detections/{train,val}/NNNNNN.txt  simulated base-detector results (16 columns)

@@ -19,7 +19,8 @@ Noise model, per ground-truth ``Car`` row of a frame (parameters in DetectorNois
 * **False positives**: ``Poisson(fp_per_frame)`` boxes per frame, car-sized, on the road plane at a random
   depth in 5-50 m and a random image column, scores uniform in ``[0.05, fp_score_max]``.
 
-Results are written to ``<root>/detections/<split>/NNNNNN.txt`` (16 columns, empty file when none).
+Results are written to ``<root>/detections/<split>/NNNNNN.txt`` (16 columns, empty file when none);
+the truncation and occlusion columns are 0, as real detectors (DID-M3D) write them.
 """
 from __future__ import annotations
 
@@ -79,7 +80,7 @@ def detect_frame(gt: K.Labels, P2: np.ndarray, cfg: DetectorNoiseConfig, rng: np
         yaw_err = abs(float(G.wrap_angle(yaw - gt.ry[i])))
         q = np.exp(-0.5 * (rel / cfg.score_depth_sigma) ** 2) * (1 - 0.4 * (yaw_err > 0.5))
         score = float(np.clip(0.25 + 0.7 * q - 0.1 * occ + cfg.score_noise * rng.standard_normal(), cfg.score_floor, 1))
-        for k, v in (("type", "Car"), ("truncated", gt.truncated[i]), ("occluded", gt.occluded[i]),
+        for k, v in (("type", "Car"), ("truncated", 0.0), ("occluded", 0),  # as real detectors write them
                      ("alpha", float(G.alpha_from_ry(yaw, loc[0], loc[2]))), ("bbox", box), ("dims", dims),
                      ("loc", loc), ("ry", yaw), ("score", score)):
             out[k].append(v)

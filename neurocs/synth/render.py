@@ -56,8 +56,8 @@ class Hits:
     t: np.ndarray        # [N] float64 ray parameter (inf = miss)
     obj: np.ndarray      # [N] int64 object index into layout.objects (-1 = miss)
     prim: np.ndarray     # [N] int64 triangle index within that object
-    bary: np.ndarray     # [N, 2] float64 barycentric (u, v) of the hit in the triangle
-    normal: np.ndarray   # [N, 3] float64 geometric normal (camera frame, unnormalized sign)
+    bary: np.ndarray     # [N, 2] float32 barycentric (u, v) of the hit in the triangle
+    normal: np.ndarray   # [N, 3] float32 geometric normal (camera frame, either sign)
 
 
 def build_scene(objects, indices=None) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
@@ -85,8 +85,8 @@ def cast(scene, gmap: np.ndarray, origin: np.ndarray, dirs: np.ndarray) -> Hits:
     hit = gid != _INVALID
     obj = np.where(hit, gmap[np.where(hit, gid, 0)] if len(gmap) else -1, -1)
     t = np.where(hit, out["t_hit"].numpy().astype(np.float64), np.inf)
-    return Hits(t, obj, out["primitive_ids"].numpy().astype(np.int64),
-                out["primitive_uvs"].numpy().astype(np.float64), out["primitive_normals"].numpy().astype(np.float64))
+    return Hits(t, obj, out["primitive_ids"].numpy().astype(np.int64), out["primitive_uvs"].numpy(),
+                out["primitive_normals"].numpy())
 
 
 def apply3(x: np.ndarray, M: np.ndarray, t=None) -> np.ndarray:
@@ -155,7 +155,7 @@ def surface(layout: Layout, hits: Hits, sel: np.ndarray, p: np.ndarray, dirs: np
     obj, prim = obj_all[order], hits.prim[sel]
     mat = np.zeros(n, np.int8)
     alb = np.zeros((n, 3))
-    nrm = hits.normal[sel]
+    nrm = hits.normal[sel].astype(np.float64)
     nocs = np.zeros((n, 3))
     bounds = np.searchsorted(obj, np.arange(len(layout.objects) + 1))
     for i, o in enumerate(layout.objects):
@@ -165,7 +165,7 @@ def surface(layout: Layout, hits: Hits, sel: np.ndarray, p: np.ndarray, dirs: np
         pr, pk, dk = prim[k], p[k], dirs[k]
         if o.vertex_normals is not None:  # smooth shading: interpolate vertex normals
             tri = o.triangles[pr]
-            uv = hits.bary[sel[k]]
+            uv = hits.bary[sel[k]].astype(np.float64)
             w0 = 1 - uv[:, 0] - uv[:, 1]
             vn = o.vertex_normals
             nrm[k] = w0[:, None] * vn[tri[:, 0]] + uv[:, :1] * vn[tri[:, 1]] + uv[:, 1:] * vn[tri[:, 2]]

@@ -154,6 +154,7 @@ def sample_layout(cfg: SynthConfig, rng: np.random.Generator, P2: np.ndarray) ->
 
     # ---------------- cars
     n_cars = int(rng.integers(cfg.cars_min, cfg.cars_max + 1))
+    placed: list = []  # (kind, lat, lon, length) of the cars placed so far
     for _ in range(n_cars):
         shape = M.sample_car_shape(rng)
         car = M.build_car(shape)
@@ -161,16 +162,24 @@ def sample_layout(cfg: SynthConfig, rng: np.random.Generator, P2: np.ndarray) ->
         for _try in range(25):
             u = rng.random()
             lon = cfg.dist_min + (cfg.dist_max - cfg.dist_min) * rng.beta(1.2, 1.6)
+            follow = rng.random() < cfg.queue_prob
+            gap = rng.uniform(0.6, 3.0)
             if u < cfg.parked_fraction and park > 0:
                 side = 1 if rng.random() < 0.6 else -1
                 lat = side * (nl * lw + park / 2 + rng.normal(0, 0.12))
                 rho = (-np.pi / 2 if side > 0 else np.pi / 2) + rng.normal(0, 0.04)
                 if rng.random() < 0.15:
                     rho += np.pi  # parked against the traffic direction
+                row = [q for q in placed if q[0] == "parked" and np.sign(q[1]) == side]
+                if follow and row:  # parked rows: bumper to bumper behind or ahead of a parked car
+                    q = row[int(rng.integers(len(row)))]
+                    lon = q[2] + rng.choice([-1, 1]) * (q[3] / 2 + l / 2 + gap)
+                kind = "parked"
             elif u < cfg.parked_fraction + cfg.crossing_fraction and inter is not None:
                 lon = rng.uniform(inter[0] + 1.5, inter[1] - 1.5)
                 lat = rng.uniform(-road_half - 12, road_half + 12)
                 rho = (0.0 if rng.random() < 0.5 else np.pi) + rng.normal(0, 0.05)
+                kind = "crossing"
             else:
                 d = 1 if rng.random() < 0.55 else -1
                 lane = int(rng.integers(0, nl))
@@ -178,6 +187,11 @@ def sample_layout(cfg: SynthConfig, rng: np.random.Generator, P2: np.ndarray) ->
                 rho = (-np.pi / 2 if d > 0 else np.pi / 2) + rng.normal(0, 0.03)
                 if rng.random() < 0.06:
                     rho += rng.normal(0, 0.5)  # lane change / turning
+                row = [q for q in placed if q[0] == "driving" and abs(q[1] - lat) < lw / 2]
+                if follow and row:  # traffic queues: a few metres behind or ahead of a car in the lane
+                    q = row[int(rng.integers(len(row)))]
+                    lon = q[2] + rng.choice([-1, 1]) * (q[3] / 2 + l / 2 + 2 * gap + rng.uniform(0, 6))
+                kind = "driving"
             ctr = road([lat, yg - h / 2, lon])
             ry = float(G.wrap_angle(psi + rho))
             if not (cfg.dist_min <= ctr[2] <= cfg.dist_max) or not _in_view(ctr, car.dims_hwl, ry, P2):
@@ -186,6 +200,7 @@ def sample_layout(cfg: SynthConfig, rng: np.random.Generator, P2: np.ndarray) ->
             if any(rects_overlap(fp, f) for f in feet):
                 continue
             feet.append(fp)
+            placed.append((kind, lat, lon, l))
             colour = _PAINTS[rng.choice(len(_PAINTS), p=_PAINT_P)] * rng.uniform(0.85, 1.1) + rng.normal(0, 0.015, 3)
             objs.append(_labelled("car", "Car", car, ctr, ry, np.clip(colour, 0.02, 0.95), car))
             break
@@ -198,6 +213,8 @@ def sample_layout(cfg: SynthConfig, rng: np.random.Generator, P2: np.ndarray) ->
             rho = rng.uniform(-np.pi, np.pi) if not face_road else (np.pi / 2 * rng.choice([-1, 1]) + rng.normal(0, 0.3))
             h = model.dims_hwl[0]
             base = yg - (0.12 if abs(lat) > road_half else 0.0)
+            if abs(lat) > road_half and not lon_ok(lon - 1.0, lon + 1.0):
+                continue  # no sidewalk inside the cross street
             ctr = road([lat, base - h / 2, lon])
             ry = float(G.wrap_angle(psi + rho))
             corners = G.obj_to_cam(G.box_corners_obj(model.dims_hwl), ctr, ry)

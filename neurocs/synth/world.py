@@ -27,7 +27,7 @@ from neurocs.synth import render as R
 from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib, lidar_pose
 from neurocs.synth.scene import sample_layout
 
-GENERATOR_VERSION = "synth-1"
+GENERATOR_VERSION = "synth-2"
 # occlusion level from the visible fraction of the unoccluded (amodal) mask: >= 0.8 -> 0, >= 0.4 -> 1, else 2
 OCCLUSION_THRESHOLDS = (0.8, 0.4)
 # config fields that do not change the generated files (excluded from the identity)
