@@ -13,7 +13,7 @@ Crop pixel convention
 ---------------------
 Image coordinates put pixel (column u, row v)'s centre at integer (u, v) (the convention of P2). A crop
 window (x0, y0, x1, y1) resampled to ``out_hw = (H, W)`` has its pixel (i, j) centred at
-``u = x0 + (j + 0.5) (x1 - x0) / W``, ``v = y0 + (i + 0.5) (y1 - y0) / H`` (:func:`crop_pixel_uv`); the
+``u = x0 + (j + 0.5) (x1 - x0) / W - 0.5``, ``v = y0 + (i + 0.5) (y1 - y0) / H - 0.5`` (:func:`crop_pixel_uv`); the
 dataset layer should crop images with the same mapping (e.g. cv2.remap on these uv).
 """
 from __future__ import annotations
@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry
+from neurocs.dataset import crop_pixel_centres
 
 __all__ = [
     "CropRays", "RenderOutput", "crop_pixel_uv", "rays_for_crop", "ray_cube_intersection",
@@ -62,10 +63,8 @@ def crop_pixel_uv(crop_window, out_hw) -> np.ndarray:
     H, W = int(out_hw[0]), int(out_hw[1])
     if not (x1 > x0 and y1 > y0 and H > 0 and W > 0):
         raise ValueError(f"bad crop window {crop_window} or output size {out_hw}")
-    u = x0 + (np.arange(W) + 0.5) * (x1 - x0) / W
-    v = y0 + (np.arange(H) + 0.5) * (y1 - y0) / H
-    uu, vv = np.meshgrid(u, v, indexing="xy")
-    return np.stack([uu.ravel(), vv.ravel()], -1)
+    # the one crop convention of the project (integer image coordinates are pixel centres)
+    return crop_pixel_centres(crop_window, (H, W)).reshape(-1, 2)
 
 
 def rays_for_crop(P2, crop_window, out_hw, center, ry, dims_hwl) -> CropRays:

@@ -344,9 +344,11 @@ def test_ray_cube_intersection_matches_numpy():
 # rays through a known box
 # ----------------------------------------------------------------------------------------------------
 def test_crop_pixel_uv_convention():
+    # window (10, 20)-(14, 22) in pixel-edge coordinates at native resolution = pixels 10..13, 20..21,
+    # whose centres are at integer image coordinates
     uv = crop_pixel_uv((10.0, 20.0, 14.0, 22.0), (2, 4))
-    assert np.allclose(uv[:4, 0], [10.5, 11.5, 12.5, 13.5]) and np.allclose(uv[:4, 1], 20.5)
-    assert np.allclose(uv[4:, 1], 21.5)
+    assert np.allclose(uv[:4, 0], [10, 11, 12, 13]) and np.allclose(uv[:4, 1], 20)
+    assert np.allclose(uv[4:, 1], 21)
 
 
 def test_rays_through_known_box():
@@ -354,7 +356,7 @@ def test_rays_through_known_box():
     center = np.array([2.0, 1.0, 15.0])
     ry = 0.3
     (uc, vc), _ = geometry.project_rect_to_image(center, P2)
-    win = (uc - 40.0, vc - 30.0, uc + 40.0, vc + 30.0)          # pixel (i, j) = (1, 1) of a 3x3 crop is the centre
+    win = (uc - 39.5, vc - 29.5, uc + 40.5, vc + 30.5)          # pixel (i, j) = (1, 1) of a 3x3 crop is the centre
     rays = rays_for_crop(P2, win, (3, 3), center, ry, dims)
     assert rays.origins_nocs.shape == (9, 3) and rays.dirs_nocs.shape == (9, 3) and rays.pix_uv.shape == (9, 2)
     assert np.allclose(rays.pix_uv[4], [uc, vc], atol=1e-3)

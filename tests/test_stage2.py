@@ -151,9 +151,9 @@ def test_label_rays_pixel_centres():
         uv, _ = geo.project_rect_to_image(x_cam, P2)
         assert np.abs(uv - r.uv).max() < 1e-3
     # the same ray math as stage 1's rays_for_crop, once its pixel convention is accounted for
-    shift = crop_pixel_uv(win, (S, S)) - crop_pixel_centres(win, (S, S)).reshape(-1, 2)   # 0 or +0.5
+    shift = crop_pixel_uv(win, (S, S)) - crop_pixel_centres(win, (S, S)).reshape(-1, 2)
     dx = float(shift[0, 0])
-    assert np.allclose(shift, dx)
+    assert np.allclose(shift, 0.0)   # one pixel convention in the whole project
     s1 = rays_for_crop(P2, (win[0] - dx, win[1] - dx, win[2] - dx, win[3] - dx), (S, S), center, ry, dims)
     assert np.allclose(s1.pix_uv, r.uv, atol=1e-4)
     assert np.allclose(s1.dirs_nocs, r.dirs, atol=1e-6) and np.allclose(s1.origins_nocs, r.origins, atol=1e-6)
