@@ -21,7 +21,7 @@ stage1:
   variant: M                # M | ML | MC | MLC
   num_bases: 16             # paper: 64 (configs/kitti.yaml)
   levels: [8, 16, 32]
-  steps: 1200
+  steps: 800                # x 16 instances x 128 rays x 32 samples: ~2-3 min on 2 idle cores
 
 stage2:
   splits: [train, val]

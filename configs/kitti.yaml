@@ -21,15 +21,23 @@ dataset:
   val_split: val
 
 stage1:
-  variant: M
+  variant: M                # M | ML | MC | MLC (MC / MLC need depth_dir)
   num_bases: 64             # paper
   levels: [16, 32, 64, 128]
   feat_dim: 4
   hidden: 64
+  crop_size: 64             # encoder input (the in-memory bank holds N x 4 x S x S floats)
+  ray_max_side: 64          # ray grid per instance: ~15k KITTI train cars x <= 64 x 64 px fits in ~6 GB
   n_samples: 64
   rays_per_instance: 256
   instances_per_batch: 64
   steps: 60000
+  checkpoint_every: 1000
+  log_every: 100
+  hq_min_height: 40.0       # paper: bases from instances >= 40 px tall and not occluded
+  hq_max_occlusion: 0
+  kl: true
+  dense_prior: true
 
 stage2:
   splits: [train, val]

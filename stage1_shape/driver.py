@@ -262,7 +262,7 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
     seed = int(ctx.cfg.run.seed)
     weights = section_loss_weights(sec)
     uses_lidar, uses_depth = weights.lidar != 0.0, weights.depth != 0.0
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
 
     # 1. extraction
     ds = KittiDataset(ctx.data.root, ctx.cfg.dataset.train_split, ctx.cfg.dataset,
@@ -273,7 +273,7 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
     bank = T.pack_bank(recs, dev, use_lidar=uses_lidar, use_depth=uses_depth, fg_weight=sec.fg_sample_weight,
                        boundary_weight=sec.boundary_sample_weight, point_weight=sec.point_sample_weight)
     del recs
-    t_extract = time.time() - t0
+    t_extract, c_extract = time.time() - t0, time.process_time() - c0
 
     # 2. training
     model = build_model(sec, seed).to(dev)
@@ -290,7 +290,7 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
     elif log_path.exists():
         log_path.unlink()
     model.train()
-    t1 = time.time()
+    t1, c1 = time.time(), time.process_time()
     rays_done = 0
     bar = tqdm(total=sec.steps, initial=step, desc="stage1 train", disable=not ctx.progress, unit="step")
     while step < sec.steps:
@@ -325,7 +325,7 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
         if step_hook is not None:
             step_hook(step)
     bar.close()
-    t_train = time.time() - t1
+    t_train, c_train = time.time() - t1, time.process_time() - c1
 
     # 3. model, previews, meshes
     t2 = time.time()
@@ -360,6 +360,9 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
                                  "eval_val": metrics.get("eval_val")})
     metrics["seconds"] = {"extract": round(t_extract, 2), "train": round(t_train, 2),
                           "export_eval": round(time.time() - t2, 2), "total": round(time.time() - t0, 2)}
+    # CPU seconds of this process (all threads): on a shared machine, wall / CPU shows the contention
+    metrics["cpu_seconds"] = {"extract": round(c_extract, 2), "train": round(c_train, 2),
+                              "total": round(time.process_time() - c0, 2)}
     if t_train > 0 and resumed_from is None:
         metrics["train_rays_per_s"] = round(rays_done / t_train, 1)
     ck_path.unlink(missing_ok=True)        # the artifact keeps model.pt; the resumable state is not needed

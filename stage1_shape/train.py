@@ -43,12 +43,13 @@ from neurocs.dataset import InstanceView, crop_pixel_centres, crop_resize
 from stage1_shape import losses as L
 from stage1_shape.encoder_input import encoder_input
 from stage1_shape.model import Latents, ShapeModel
-from stage1_shape.render import RenderOutput, rays_for_crop, ray_cube_intersection, render_instances
+from stage1_shape.render import (RenderOutput, composite, rays_for_crop, ray_cube_intersection, render_instances,
+                                 sample_along_rays)
 
 __all__ = [
     "LOSS_NAMES", "LossWeights", "loss_weights", "ray_grid_hw", "crop_rays", "lidar_targets",
     "InstanceRecord", "extract_instance", "InstanceBank", "pack_bank", "sample_rays", "StepResult",
-    "training_step", "render_full", "EvalResult", "evaluate_bank", "is_high_quality",
+    "training_step", "render_with_points", "render_full", "EvalResult", "evaluate_bank", "is_high_quality",
 ]
 
 LOSS_NAMES = ("occ", "rgb", "lidar", "depth", "kl", "prior")
@@ -340,6 +341,27 @@ def sample_rays(bank: InstanceBank, inst: Tensor, rays_per_instance: int, genera
 # ----------------------------------------------------------------------------------------------------
 # One training step
 # ----------------------------------------------------------------------------------------------------
+def render_with_points(model: ShapeModel, lat: Latents, origins: Tensor, dirs: Tensor, n_samples: int,
+                       generator: torch.Generator | None, update_bases: Tensor | None, extra_pts: Tensor | None
+                       ) -> tuple[RenderOutput, Tensor | None]:
+    """:func:`stage1_shape.render.render_instances` (stratified) plus the density at extra points
+    [I, Q, 3] (the dense prior's) in the *same* model query, so every instance's deformed grids are formed
+    once per step. Returns (RenderOutput [I, R], sigma [I, Q] or None). Same result as the two separate
+    calls (tested)."""
+    if extra_pts is None:
+        return render_instances(model, lat, origins, dirs, n_samples=n_samples, stratified=True,
+                                generator=generator, update_bases=update_bases), None
+    I, R, _ = origins.shape
+    near, far, hit = ray_cube_intersection(origins, dirs)
+    t, delta = sample_along_rays(near, far, n_samples, True, generator)                       # [I, R, S]
+    pts = origins[:, :, None, :] + t[..., None] * dirs[:, :, None, :]                          # [I, R, S, 3]
+    allp = torch.cat([pts.reshape(I, R * n_samples, 3), extra_pts], 1)
+    sigma, rgb = model.query(allp, lat, update_bases)
+    RS = R * n_samples
+    out = composite(sigma[:, :RS].view(I, R, n_samples), rgb[:, :RS].view(I, R, n_samples, 3), pts, t, delta, hit)
+    return out, sigma[:, RS:]
+
+
 class StepResult(NamedTuple):
     loss: Tensor                # scalar, weighted sum (graph attached)
     terms: dict                 # name -> float, unweighted value of every active term
@@ -359,8 +381,8 @@ def training_step(model: ShapeModel, bank: InstanceBank, weights: LossWeights, *
     lat = model.encode(bank.crops[inst], sample=True, generator=generator)
     upd = bank.hq[inst]
     origins = bank.origin[inst][:, None, :].expand(I, rays_per_instance, 3)
-    out = render_instances(model, lat, origins, bank.dirs[pix], n_samples=n_samples, stratified=True,
-                           generator=generator, update_bases=upd)
+    prior_pts = L.random_cube_points(I, prior_points, generator=generator, device=dev) if weights.prior else None
+    out, prior_sigma = render_with_points(model, lat, origins, bank.dirs[pix], n_samples, generator, upd, prior_pts)
     occ_t = bank.occ[pix]
     fg = occ_t == 1
     terms: dict[str, Tensor] = {"occ": L.occupancy_loss(out.occupancy, occ_t), "rgb": L.rgb_loss(out.rgb, bank.rgb[pix], fg)}
@@ -371,8 +393,7 @@ def training_step(model: ShapeModel, bank: InstanceBank, weights: LossWeights, *
     if weights.kl:
         terms["kl"] = L.kl_loss(lat.mu_shape, lat.logvar_shape) + L.kl_loss(lat.mu_color, lat.logvar_color)
     if weights.prior:
-        pts = L.random_cube_points(I, prior_points, generator=generator, device=dev)
-        terms["prior"] = L.dense_prior_loss(model.density(pts, lat, upd), prior_d)
+        terms["prior"] = L.dense_prior_loss(prior_sigma, prior_d)
     loss = sum(getattr(weights, k) * v for k, v in terms.items())
     return StepResult(loss, {k: float(v.detach()) for k, v in terms.items()}, I * rays_per_instance)
 

@@ -210,6 +210,28 @@ def test_variant_switches_select_losses(recs16):
         r.loss.backward()
 
 
+def test_render_with_points_equals_separate_calls(recs16):
+    from stage1_shape.render import render_instances
+    cfg = load_config(None, TINY)
+    model = build_model(cfg.stage1, 0)
+    bank = T.pack_bank(recs16[:3], "cpu", use_lidar=False, use_depth=False)
+    g = torch.Generator().manual_seed(0)
+    pix = T.sample_rays(bank, torch.arange(3), 20, g)
+    lat = model.encode(bank.crops[:3], sample=False)
+    o = bank.origin[:3, None].expand(3, 20, 3)
+    extra = torch.rand(3, 7, 3, generator=g) - 0.5
+    upd = torch.tensor([True, False, True])
+    a, sa = T.render_with_points(model, lat, o, bank.dirs[pix], 8, torch.Generator().manual_seed(5), upd, extra)
+    b = render_instances(model, lat, o, bank.dirs[pix], 8, True, torch.Generator().manual_seed(5), upd)
+    sb = model.density(extra, lat, upd)
+    for f in ("occupancy", "rgb", "nocs", "t"):
+        assert torch.allclose(getattr(a, f), getattr(b, f), atol=1e-6), f
+    assert torch.allclose(sa, sb, atol=1e-6)
+    ga = torch.autograd.grad(a.occupancy.sum() + sa.sum(), model.shape_mu[0], retain_graph=True)[0]
+    gb = torch.autograd.grad(b.occupancy.sum() + sb.sum(), model.shape_mu[0])[0]
+    assert torch.allclose(ga, gb, atol=1e-5)
+
+
 def test_bases_learn_only_from_high_quality(recs16):
     cfg = load_config(None, TINY)
     recs = recs16

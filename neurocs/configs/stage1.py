@@ -23,7 +23,7 @@ class Stage1Config:
     n_samples: int = 32  # stratified samples per ray
     rays_per_instance: int = 128  # rays drawn per instance per step
     instances_per_batch: int = 16  # instances per step
-    steps: int = 1200  # optimisation steps
+    steps: int = 800  # optimisation steps (default world: ~2-3 min of training on 2 idle cores)
     lr: float = 0.01  # learning rate of grids and decoders (Adam)
     encoder_lr: float = 0.001  # learning rate of the coefficient encoder
     lr_final_factor: float = 0.1  # both learning rates decay exponentially to this factor at the last step
@@ -40,7 +40,7 @@ class Stage1Config:
     dense_prior: bool = True  # use the dense prior mean exp(-sigma*d) (only when no Lidar is used: M, MC)
     w_prior: float = 0.01  # weight of the dense prior
     prior_d: float = 0.05  # metres: the step d in exp(-sigma*d) of the dense prior (paper 0.05)
-    prior_points: int = 2048  # random cube points per instance per step for the dense prior
+    prior_points: int = 512  # random cube points per instance per step for the dense prior (queried with the ray samples)
     hq_min_height: float = 40.0  # bases learn only from instances at least this tall (px) ...
     hq_max_occlusion: int = 0  # ... and at most this occluded
     log_every: int = 25  # steps between lines of metrics.jsonl
@@ -50,4 +50,4 @@ class Stage1Config:
     mesh_resolution: int = 64  # marching-tetrahedra grid resolution of the exported meshes
     mesh_threshold: float = 10.0  # density (1/metre) of the exported iso-surface
     eval_instances: int = 128  # synthetic world: instances of the val split (and of the train split) measured at the end (0 = all)
-    eval_n_samples: int = 64  # samples per ray for the final measurements and previews (midpoints)
+    eval_n_samples: int = 32  # samples per ray for the final measurements and previews (midpoints)
