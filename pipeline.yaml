@@ -30,6 +30,7 @@ stage3:
   backbone: resnet18        # paper: resnet50 (configs/kitti.yaml)
   crop_size: 64
   epochs: 12
+  bf16: false               # bf16 autocast training measured slower than float32 on this CPU (see README)
 
 stage4:
   nocs_source: student

@@ -178,5 +178,24 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, overrides):
     click.echo(f"world written to {out}")
 
 
+@main.command()
+@click.option("--rows", default=None, help="comma-separated row names (default: all; see neurocs/ablate.py)")
+@click.option("--out", "out_file", default="runs/ablation", show_default=True, type=click.Path(dir_okay=False),
+              help="write <out>.md and <out>.json")
+@_set_option
+@click.pass_obj
+def ablate(obj: _Ctx, rows, out_file, overrides):
+    """The paper's ablations on the synthetic world, side by side (AP40 3D Moderate, PnP / + fusion)."""
+    from neurocs import ablate as A
+    from neurocs.pipeline import PipelineError
+    try:
+        res = A.run_ablation(obj.config_path, obj.overrides + list(overrides),
+                             rows.split(",") if rows else None, log=lambda s: click.echo(s, err=True))
+    except (PipelineError, ValueError, ConfigError) as e:
+        raise click.ClickException(str(e)) from None
+    A.write_results(res, Path(out_file))
+    click.echo(A.format_markdown(res))
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

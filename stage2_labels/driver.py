@@ -42,22 +42,25 @@ def stage1_key_of(folder: Path) -> str:
 
 
 def run(ctx: StageContext) -> dict:
-    from stage1_shape.checkpoint import load_shape_model
-
     sec = ctx.section
-    s1 = Path(ctx.inputs["stage1_shape"])
-    model, meta = load_shape_model(s1 / "model.pt", ctx.device)
-    crop_size = int(meta.get("crop_size", model.crop_size))
-    enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
-    s1key = stage1_key_of(s1)
+    raw = sec.label_source != "nerf"
+    if raw:     # the "w/o NeRF" baselines: labels straight from Lidar or depth completion
+        model, crop_size, enc_enlarge, s1key = None, 0, sec.box_enlarge, f"none ({sec.label_source})"
+    else:
+        from stage1_shape.checkpoint import load_shape_model
+        s1 = Path(ctx.inputs["stage1_shape"])
+        model, meta = load_shape_model(s1 / "model.pt", ctx.device)
+        crop_size = int(meta.get("crop_size", model.crop_size))
+        enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
+        s1key = stage1_key_of(s1)
     config_yaml = yaml.safe_dump(to_plain(sec), sort_keys=True)
     metrics: dict = {"splits": {}}
     results = []
     ctx.work_dir.mkdir(parents=True, exist_ok=True)
     for split in sec.splits:
         imageset = imageset_of(split, ctx.cfg)
-        ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=False, load_depth=False,
-                          synthetic=False)
+        ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=sec.label_source == "lidar",
+                          load_depth=sec.label_source == "completion", synthetic=False)
         out = ctx.work_dir / f"labels_{split}.h5"
         if out.exists():     # finished before an interruption of a later split: validate, keep
             with labels_h5.open_label_file(out) as f:
@@ -70,7 +73,9 @@ def run(ctx: StageContext) -> dict:
                                       batch_instances=sec.batch_instances, stage1_key=s1key,
                                       config_yaml=config_yaml, compression_level=sec.compression_level,
                                       device=ctx.device, progress=ctx.progress,
-                                      extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity})
+                                      extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity,
+                                                   "label_source": sec.label_source},
+                                      source=sec.label_source)
             metrics["splits"][split] = {"instances": st.num_instances, "seconds": round(st.seconds, 3),
                                         "instances_per_s": round(st.rendered / max(st.seconds, 1e-9), 2),
                                         "resumed": st.resumed}
@@ -91,5 +96,6 @@ def run(ctx: StageContext) -> dict:
     return metrics
 
 
-STAGE = StageSpec(name="stage2_labels", number=2, section="stage2", inputs=lambda cfg: ("stage1_shape",), run=run,
+STAGE = StageSpec(name="stage2_labels", number=2, section="stage2",
+                  inputs=lambda cfg: ("stage1_shape",) if cfg.stage2.label_source == "nerf" else (), run=run,
                   title="NOCS pseudo labels (HDF5)")

@@ -129,6 +129,37 @@ def visible_mask_map(view: InstanceView, map_size: int) -> np.ndarray:
     return crop_resize(view.visible, (0, 0, w, h), (map_size, map_size), nearest=True)
 
 
+def raw_label_maps(views: Sequence[InstanceView], map_size: int, source: str) -> LabelMaps:
+    """Label maps from the raw 3D data instead of the shape model ("w/o NeRF" baselines).
+
+    lidar: each Lidar point inside the box labels the map pixel its projection falls in (sparse);
+    completion: the depth completion back-projected to NOCS on the visible mask (``depth_nocs``), resampled
+    mask-weighted to S x S. ``occupancy`` is 1 where a label exists, 0 elsewhere; rgb is 0."""
+    S = int(map_size)
+    nocs = np.zeros((len(views), S, S, 3), np.float32)
+    occ = np.zeros((len(views), S, S), np.float32)
+    for k, v in enumerate(views):
+        x0, y0, x1, y1 = v.window
+        if source == "lidar":
+            if len(v.lidar_uv):
+                j = np.floor((v.lidar_uv[:, 0] + 0.5 - x0) * S / (x1 - x0)).astype(np.int64)
+                i = np.floor((v.lidar_uv[:, 1] + 0.5 - y0) * S / (y1 - y0)).astype(np.int64)
+                ok = (i >= 0) & (i < S) & (j >= 0) & (j < S)
+                nocs[k, i[ok], j[ok]] = np.clip(v.lidar_nocs[ok], -0.5, 0.5)
+                occ[k, i[ok], j[ok]] = 1.0
+        elif source == "completion":
+            h, w = v.depth_valid.shape
+            val = v.depth_valid.astype(np.float32)
+            stack = np.concatenate([v.depth_nocs * val[..., None], val[..., None]], -1)
+            rs = crop_resize(stack, (0, 0, w, h), (S, S))
+            good = rs[..., 3] > 0.5
+            nocs[k][good] = np.clip(rs[..., :3][good] / rs[..., 3][good][:, None], -0.5, 0.5)
+            occ[k][good] = 1.0
+        else:
+            raise ValueError(f"unknown label source {source!r} (nerf, lidar, completion)")
+    return LabelMaps(nocs=nocs, occupancy=occ, rgb=np.zeros((len(views), S, S, 3), np.float32))
+
+
 def render_views(model, enc_views: Sequence[InstanceView], label_views: Sequence[InstanceView], map_size: int,
                  crop_size: int, n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
     """Label maps of instances: encoder input from ``enc_views`` (stage-1 window), rays over the windows of
@@ -192,8 +223,11 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
                      box_enlarge: float, encoder_enlarge: float, crop_size: int, n_samples: int,
                      batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
                      device="cpu", progress: bool = True, on_batch: Callable[[int], None] | None = None,
-                     extra_attrs: dict | None = None) -> WriteStats:
+                     extra_attrs: dict | None = None, source: str = "nerf") -> WriteStats:
     """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
+
+    source "nerf" renders the stage-1 ``model``; "lidar" / "completion" write the raw alternatives instead
+    (:func:`raw_label_maps`; model unused, the dataset must load Lidar / depth) — the paper's "w/o NeRF" rows.
 
     on_batch(k) is called after the k-th batch of this call has been written and flagged done (tests use
     it to simulate a kill)."""
@@ -232,7 +266,10 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
             lab_views = [instance_view(frames[refs[i][0]], refs[i][1], box_enlarge) for i in idx]
             enc_views = lab_views if encoder_enlarge == box_enlarge else [
                 instance_view(frames[refs[i][0]], refs[i][1], encoder_enlarge) for i in idx]
-            maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device)
+            if source == "nerf":
+                maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device)
+            else:
+                maps = raw_label_maps(lab_views, S, source)
             sl = slice(idx[0], idx[-1] + 1)
             f["window"][sl] = np.array([v.window for v in lab_views], np.int32)
             f["box"][sl] = np.array([np.r_[v.dims, v.loc, v.ry] for v in lab_views], np.float64)

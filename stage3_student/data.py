@@ -59,6 +59,7 @@ class LabelSet:
     P2: np.ndarray           # [N, 3, 4]
     nocs: np.ndarray         # [N, Sm, Sm, 3] float16
     mask: np.ndarray         # [N, Sm, Sm] uint8 GT visible mask
+    labelled: np.ndarray | None = None  # [N, Sm, Sm] bool: the label exists (rendered occupancy > 0.5; sparse for raw sources)
 
     def __len__(self) -> int:
         return len(self.row)
@@ -71,6 +72,7 @@ class LabelSet:
             idx = read_index(f)
             nocs = f["nocs"][...]
             mask = f["mask"][...]
+            labelled = f["occupancy"][...] > 0.5
         if len(idx["row"]) == 0:
             raise ValueError(f"{path}: the label file holds no instances")
         bad = np.flatnonzero(~np.isfinite(nocs.reshape(len(nocs), -1)).all(1))
@@ -78,7 +80,7 @@ class LabelSet:
             raise ValueError(f"{path}: non-finite NOCS in instances {bad[:10].tolist()}")
         return LabelSet(path=path, frame_id=idx["frame_id"], row=idx["row"].astype(np.int64),
                         window=idx["window"].astype(np.int64), box=idx["box"], bbox=idx["bbox"], P2=idx["P2"],
-                        nocs=nocs, mask=mask)
+                        nocs=nocs, mask=mask, labelled=labelled)
 
 
 class ImageCache:
@@ -185,11 +187,14 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
         bbox = jitter_box(bbox, shift, ls)
     crop, win = crop_image(image, bbox, S, params.enlarge, params.mask_context)
     m = labels.mask[i].astype(np.float32)
-    stack = np.concatenate([labels.nocs[i].astype(np.float32) * m[..., None], m[..., None]], -1)
+    # NOCS is supervised where the GT mask and the label both exist (sparse for Lidar/completion labels):
+    # a label-weighted average, valid where that weight survives the resampling (> 0.25 keeps single pixels)
+    lab = m if labels.labelled is None else m * labels.labelled[i]
+    stack = np.concatenate([labels.nocs[i].astype(np.float32) * lab[..., None], lab[..., None]], -1)
     rs = resample_map(stack, labels.window[i], win, (S, S))
-    mask = rs[..., 3]
-    nocs = rs[..., :3] / np.maximum(mask, 1e-6)[..., None]
-    valid = mask > 0.5
+    mask = resample_map(m, labels.window[i], win, (S, S))
+    nocs = rs[..., :3] / np.maximum(rs[..., 3], 1e-6)[..., None]
+    valid = (rs[..., 3] > 0.25) & (mask > 0.5)
     nocs = np.where(valid[..., None], np.clip(nocs, -0.5, 0.5), 0.0).astype(np.float32)
     if flip is None:
         flip = bool(params.flip_aug and rng is not None and rng.random() < 0.5)

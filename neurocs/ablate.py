@@ -1,0 +1,116 @@
+"""The paper's ablations on the synthetic world, side by side (``neurocs-pipeline ablate``).
+
+Every row is the default pipeline with a few config overrides; all rows share one run name, so stages
+whose config (and inputs) did not change are reused from the cache (e.g. the "no score head" row reuses
+stages 1–3 of the default). Each row reports Car AP40 3D Moderate on the val split for PnP only and with
+scale fusion, and states whether the paper's direction holds here.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from neurocs.config import PipelineConfig, load_config
+from neurocs.kitti import atomic_write_text
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    name: str                      # short id
+    title: str                     # what the row is
+    overrides: tuple[str, ...]     # --set style overrides on top of the base config
+    variant: str = "pnp"           # stage-4 variant family read for "PnP only" (…_fusion for fusion)
+    compare_to: str = ""           # row the paper's claim compares against
+    claim: str = ""                # the paper's direction, e.g. "beats" / "worse than"
+
+
+ROWS: tuple[AblationRow, ...] = (
+    AblationRow("M", "NeurOCS-M (masks)", ()),
+    AblationRow("ML", "NeurOCS-ML (+Lidar)", ("stage1.variant=ML",), compare_to="M", claim="at least as good as"),
+    AblationRow("MC", "NeurOCS-MC (+completion)", ("stage1.variant=MC",), compare_to="M", claim="at least as good as"),
+    AblationRow("MLC", "NeurOCS-MLC (+both)", ("stage1.variant=MLC",), compare_to="M", claim="at least as good as"),
+    AblationRow("noKL", "without the KL term", ("stage1.kl=false",), compare_to="M", claim="worse than"),
+    AblationRow("B0", "0 bases (canonical shape only)", ("stage1.num_bases=0",), compare_to="M", claim="worse than"),
+    AblationRow("B64", "64 bases", ("stage1.num_bases=64",), compare_to="M", claim="at least as good as"),
+    AblationRow("lidar_only", "student on Lidar NOCS, no shape model", ("stage2.label_source=lidar",),
+                compare_to="M", claim="worse than"),
+    AblationRow("completion_only", "student on completion NOCS, no shape model", ("stage2.label_source=completion",),
+                compare_to="M", claim="worse than"),
+    AblationRow("scene", "wider visual scope (crop enlarged 2x with context)", ("stage3.enlarge=2.0",),
+                compare_to="M", claim="worse than"),
+    AblationRow("noscore", "without score head and Jacobian (detector score)",
+                ("stage3.score_head=false", "stage4.use_score_head=false"), variant="pnp", compare_to="M",
+                claim="worse than"),
+)
+
+
+def _ap(eval_json: dict, split: str, variant: str) -> float | None:
+    try:
+        return float(eval_json[split][variant]["AP40"]["3d"]["moderate"])
+    except (KeyError, TypeError):
+        return None
+
+
+def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[str] | None = None,
+                 log: Callable[[str], None] = print) -> dict:
+    """Run the rows (all by default) and return {row: {"pnp": ap, "pnp_fusion": ap, ...}}."""
+    from neurocs.pipeline import run_pipeline
+
+    chosen = [r for r in ROWS if rows is None or r.name in rows]
+    unknown = set(rows or []) - {r.name for r in ROWS}
+    if unknown:
+        raise ValueError(f"unknown ablation rows {sorted(unknown)} (rows: {[r.name for r in ROWS]})")
+    out: dict = {}
+    for row in chosen:
+        t0 = time.time()
+        cfg = load_config(config_path, list(base_overrides) + ["run.name=ablate"] + list(row.overrides))
+        log(f"[ablate] {row.name}: {row.title} ({' '.join(row.overrides) or 'defaults'})")
+        recs = run_pipeline(cfg, "all")
+        s4 = [r for r in recs if r.name == "stage4_localize"][0]
+        ev = json.loads((s4.path / "eval.json").read_text())
+        split = cfg.stage4.splits[0]
+        out[row.name] = {
+            "title": row.title, "overrides": list(row.overrides),
+            "pnp": _ap(ev, split, row.variant), "pnp_fusion": _ap(ev, split, row.variant + "_fusion"),
+            "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
+            "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
+        }
+    return out
+
+
+def verdicts(results: dict) -> dict[str, str]:
+    """Whether each row's paper direction holds here (on PnP + fusion, AP40 3D Moderate)."""
+    by = {r.name: r for r in ROWS}
+    out = {}
+    for name, res in results.items():
+        row = by[name]
+        ref = results.get(row.compare_to)
+        if not row.compare_to or ref is None or res["pnp_fusion"] is None or ref["pnp_fusion"] is None:
+            out[name] = "reference row" if not row.compare_to else "n/a (reference row not run)"
+            continue
+        a, b = res["pnp_fusion"], ref["pnp_fusion"]
+        holds = a >= b if row.claim == "at least as good as" else a < b
+        out[name] = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f})"
+    return out
+
+
+def format_markdown(results: dict) -> str:
+    v = verdicts(results)
+    lines = ["| row | setting | AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | paper's direction here |",
+             "|---|---|---|---|---|"]
+    f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['title']} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | {v[name]} |")
+    any_row = next(iter(results.values()), None)
+    if any_row:
+        lines.append(f"\nBase detector: {f(any_row['base'])}; oracle-NOCS PnP + fusion (bound): "
+                     f"{f(any_row['oracle_pnp_fusion'])} (AP40 3D Moderate, same val split).")
+    return "\n".join(lines)
+
+
+def write_results(results: dict, out: Path) -> None:
+    atomic_write_text(out.with_suffix(".json"), json.dumps(results, indent=2))
+    atomic_write_text(out.with_suffix(".md"), format_markdown(results) + "\n")
