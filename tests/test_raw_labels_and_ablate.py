@@ -1,0 +1,53 @@
+"""The 'w/o NeRF' label sources of stage 2 and the ablation table logic."""
+import numpy as np
+import pytest
+
+from neurocs import ablate as A
+from neurocs.dataset import InstanceView
+from stage2_labels.render_labels import raw_label_maps
+
+
+def _view(window=(10, 20, 18, 28)):
+    h, w = window[3] - window[1], window[2] - window[0]
+    depth_nocs = np.zeros((h, w, 3), np.float32)
+    depth_valid = np.zeros((h, w), bool)
+    depth_nocs[2:6, 2:6] = [0.1, -0.2, 0.3]
+    depth_valid[2:6, 2:6] = True
+    z = np.zeros(3)
+    return InstanceView(
+        frame_id="000000", row=0, dims=np.ones(3), loc=z, ry=0.0, center=z, bbox=np.zeros(4), truncated=0.0,
+        occluded=0, difficulty=0, window=window, P2=np.zeros((3, 4)), image=np.zeros((h, w, 3), np.uint8),
+        visible=depth_valid.copy(), occupancy=depth_valid.astype(np.int8), depth_nocs=depth_nocs,
+        depth_valid=depth_valid,
+        # two Lidar points: image (11, 21) -> window pixel (1, 1) -> map pixel (2, 2) at S = 16 (scale 2);
+        # (17.6, 27.6) -> window (7.6, 7.6) -> map pixel floor((7.6 + 0.5) * 2) = 16 -> outside
+        lidar_nocs=np.array([[0.2, 0.1, -0.1], [0.0, 0.0, 0.0]], np.float32),
+        lidar_uv=np.array([[11.0, 21.0], [17.6, 27.6]], np.float32), exact_nocs=None, exact_mask=None)
+
+
+def test_lidar_labels_are_sparse_and_placed_at_the_projection():
+    m = raw_label_maps([_view()], 16, "lidar")
+    assert m.occupancy.sum() == 1 and m.occupancy[0, 3, 3] == 1.0   # (1 + 0.5) * 2 = 3
+    assert np.allclose(m.nocs[0, 3, 3], [0.2, 0.1, -0.1]) and np.abs(m.nocs).sum() == pytest.approx(0.4)
+
+
+def test_completion_labels_resampled_on_the_valid_region():
+    m = raw_label_maps([_view()], 16, "completion")        # 8x8 window -> 16x16 map, valid block 2..5 -> 4..11
+    assert m.occupancy[0, 5:11, 5:11].all() and m.occupancy[0, :3].sum() == 0
+    assert np.allclose(m.nocs[0, 7, 7], [0.1, -0.2, 0.3], atol=1e-5)
+    with pytest.raises(ValueError, match="unknown label source"):
+        raw_label_maps([_view()], 16, "radar")
+
+
+def test_ablation_verdicts():
+    res = {"M": {"title": "m", "pnp": 10.0, "pnp_fusion": 12.0, "base": 5.0, "oracle_pnp_fusion": 30.0},
+           "noKL": {"title": "k", "pnp": 9.0, "pnp_fusion": 13.0, "base": 5.0, "oracle_pnp_fusion": 30.0},
+           "ML": {"title": "l", "pnp": 11.0, "pnp_fusion": 12.5, "base": 5.0, "oracle_pnp_fusion": 30.0}}
+    v = A.verdicts(res)
+    assert v["M"] == "reference row"
+    assert "does NOT hold" in v["noKL"] and "(13.00 vs 12.00)" in v["noKL"]   # paper: no KL is worse
+    assert "holds" in v["ML"] and "NOT" not in v["ML"]
+    md = A.format_markdown(res)
+    assert "| noKL | k | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
+    with pytest.raises(ValueError, match="unknown ablation rows"):
+        A.run_ablation(None, [], ["nope"])
