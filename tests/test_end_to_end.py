@@ -1,0 +1,164 @@
+"""End to end on the tiny config: `neurocs-pipeline run --stages all`, the cache, the report, faults
+(SIGKILL during stages 1 and 2, then re-run), and — marked `quality` — defensible quality floors."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from neurocs.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "configs" / "tiny.yaml"
+CLI = [sys.executable, "-m", "neurocs.cli"]
+
+
+def _args(tmp: Path, runs: str = "runs") -> list[str]:
+    return ["--config", str(TINY), "--set", f"run.runs_dir={tmp / runs}", "--set", f"dataset.root={tmp / 'data'}",
+            "--set", "run.progress=false"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("e2e")
+    r = CliRunner().invoke(main, _args(tmp) + ["run", "--stages", "all"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    return tmp, r.output
+
+
+def _artifact(tmp: Path, stage: str, runs: str = "runs") -> Path:
+    """The published artifact of the tiny config's own key (other tests add artifacts of other keys)."""
+    from neurocs.config import load_config
+    from neurocs.pipeline import pipeline_status
+    cfg = load_config(TINY, [f"run.runs_dir={tmp / runs}", f"dataset.root={tmp / 'data'}", "run.progress=false"])
+    key = {s.name: s.key for s in pipeline_status(cfg)}[stage]
+    path = tmp / runs / "tiny" / stage / key
+    assert (path / "manifest.json").exists(), f"{stage} {key} is not published"
+    return path
+
+
+def test_run_all_writes_every_artifact_and_the_report(tiny_run):
+    tmp, out = tiny_run
+    for stage, files in {"stage1_shape": ["model.pt", "config.yaml"], "stage2_labels": ["labels_train.h5", "quality.json"],
+                         "stage3_student": ["model.pt", "metrics.jsonl"],
+                         "stage4_localize": ["eval.json", "results/val/data"]}.items():
+        a = _artifact(tmp, stage)
+        for f in files:
+            assert (a / f).exists(), f"{stage}: {f} missing"
+    report = (tmp / "runs" / "tiny" / "report.md").read_text()
+    assert "Car AP40" in report and "base detector" in report and "oracle NOCS PnP" in report
+    assert "label quality" in report and "| stage |" in report
+    assert "summary:" in out
+
+
+def test_second_run_is_all_fresh_and_status_says_so(tiny_run):
+    tmp, _ = tiny_run
+    t0 = time.time()
+    r = CliRunner().invoke(main, _args(tmp) + ["run", "--stages", "all"], catch_exceptions=False)
+    assert r.exit_code == 0 and r.output.count("fresh (skipped)") == 4, r.output
+    assert time.time() - t0 < 60
+    st = CliRunner().invoke(main, _args(tmp) + ["status"], catch_exceptions=False)
+    assert st.output.count(" fresh ") == 4, st.output
+
+
+def test_changing_stage3_reruns_3_and_marks_4_stale(tiny_run):
+    tmp, _ = tiny_run
+    r = CliRunner().invoke(main, _args(tmp) + ["--set", "stage3.epochs=1", "run", "--stages", "3"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    st = CliRunner().invoke(main, _args(tmp) + ["--set", "stage3.epochs=1", "status"], catch_exceptions=False).output
+    lines = {l.split()[0]: l for l in st.splitlines()[1:]}
+    assert " fresh " in lines["stage1_shape"] and " fresh " in lines["stage2_labels"]
+    assert " fresh " in lines["stage3_student"] and " stale " in lines["stage4_localize"]
+    # asking for stage 4 alone with its input missing names the stage to run
+    r = CliRunner().invoke(main, _args(tmp) + ["--set", "stage3.epochs=5", "run", "--stages", "4"])
+    assert r.exit_code != 0 and "--stages 3" in r.output
+
+
+def _kill_when(cmd: list[str], ready, timeout: float = 300.0) -> None:
+    """Start cmd, SIGKILL it as soon as ready() is true."""
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    t0 = time.time()
+    try:
+        while not ready():
+            if p.poll() is not None:
+                pytest.fail(f"the run ended (rc {p.returncode}) before it could be killed")
+            if time.time() - t0 > timeout:
+                pytest.fail("timed out waiting for the kill point")
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+
+
+def test_sigkill_during_stages_1_and_2_then_rerun_equals_uninterrupted(tiny_run):
+    tmp, _ = tiny_run
+    runs = "killed"
+    stage_dir = tmp / runs / "tiny"
+    # stage 1: kill after the first resumable checkpoint (step 20 of 60) was written
+    _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "1"],
+               lambda: any(stage_dir.glob("stage1_shape/.*.partial/checkpoint.pt")))
+    assert not any((p / "manifest.json").exists() for p in (stage_dir / "stage1_shape").iterdir())
+    st = CliRunner().invoke(main, _args(tmp, runs) + ["status"]).output
+    assert "partial" in st
+    # stage 2 cannot run on the half-done stage 1
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "2"])
+    assert r.exit_code != 0 and "--stages 1" in r.output
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "1"], catch_exceptions=False)
+    assert r.exit_code == 0
+    m1 = json.loads((_artifact(tmp, "stage1_shape", runs) / "manifest.json").read_text())
+    assert m1["metrics"]["resumed_from_step"] is not None
+    a = torch.load(_artifact(tmp, "stage1_shape", runs) / "model.pt", weights_only=True)["state_dict"]
+    b = torch.load(_artifact(tmp, "stage1_shape") / "model.pt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys()
+    worst = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+    assert worst == 0.0, f"resumed stage-1 model differs from the uninterrupted one by {worst}"
+
+    # stage 2: kill once the partial label file has rendered instances
+    def s2_ready():
+        for p in stage_dir.glob("stage2_labels/.*.partial/labels_train.h5.partial"):
+            try:
+                with h5py.File(p, "r", locking=False) as f:
+                    if f["done"][...].sum() >= 16:
+                        return True
+            except (OSError, KeyError):
+                pass
+        return False
+    _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "2"], s2_ready)
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "2"], catch_exceptions=False)
+    assert r.exit_code == 0
+    with h5py.File(_artifact(tmp, "stage2_labels", runs) / "labels_train.h5") as fa, \
+            h5py.File(_artifact(tmp, "stage2_labels") / "labels_train.h5") as fb:
+        for k in ("nocs", "occupancy", "mask", "rgb", "window", "box"):
+            assert np.array_equal(fa[k][...], fb[k][...]), f"labels_train.h5/{k} differs after kill + re-run"
+
+
+@pytest.mark.quality
+def test_quality_floors(tiny_run):
+    """Floors defended in README ("Quality floors"): the oracle-NOCS PnP beats the base detector; the
+    rendered labels' median NOCS error is below 20 cm; the student's NOCS error is below 45 cm on this
+    8-frame world after 3 epochs (the default 200-frame run reaches far less; see README)."""
+    tmp, _ = tiny_run
+    ev = json.loads((_artifact(tmp, "stage4_localize") / "eval.json").read_text())["val"]
+    base = ev["base"]["AP40"]["3d"]["moderate"]
+    oracle = ev["oracle_pnp_fusion"]["AP40"]["3d"]["moderate"]
+    print(f"\n[quality] AP40 3D mod: base {base:.2f}, oracle PnP + fusion {oracle:.2f}, "
+          f"student PnP + fusion {ev['pnp_fusion']['AP40']['3d']['moderate']:.2f}")
+    assert oracle > base
+    q = json.loads((_artifact(tmp, "stage2_labels") / "quality.json").read_text())
+    rendered = q["train"]["buckets"]["all"]["sources"]["rendered"]
+    print(f"[quality] stage-2 labels: median {rendered['median_cm']:.1f} cm, coverage {rendered['coverage']:.3f}")
+    assert rendered["median_cm"] < 20.0 and rendered["coverage"] > 0.8
+    m3 = json.loads((_artifact(tmp, "stage3_student") / "manifest.json").read_text())["metrics"]
+    print(f"[quality] student vs exact NOCS: median {m3['exact_nocs_err_cm_median']:.1f} cm")
+    assert m3["exact_nocs_err_cm_median"] < 45.0
