@@ -74,16 +74,55 @@ def main(ctx, config_path, overrides):
 @main.command()
 @click.option("--stages", default="all", show_default=True, help="all | 1 | 2-4 | 1,3")
 @click.option("--force", is_flag=True, help="re-run the named stages even if fresh")
+@click.option("--nproc", type=int, default=1, show_default=True,
+              help="processes per node: N > 1 launches the run under torchrun (DDP for stages 1 and 3, frame shards for 2 and 4)")
+@click.option("--nnodes", type=int, default=1, show_default=True, help="nodes for --nproc (several: torchrun c10d rendezvous)")
+@click.option("--rdzv-endpoint", default="", help="host:port of the rendezvous when --nnodes > 1")
+@click.option("--print-command", is_flag=True, help="print the torchrun command for --nproc / --nnodes instead of running it")
+@click.option("--shard", "shard_text", default="", metavar="I/N",
+              help="run only part I of N of the frame-sharded stages (2) into the shared runs folder; a run without --shard merges")
 @_set_option
 @click.pass_obj
-def run(obj: _Ctx, stages, force, overrides):
+def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, shard_text, overrides):
     """Run the pipeline: skip fresh stages, run stale or missing ones."""
+    from neurocs import distributed as D
     from neurocs.pipeline import PipelineError, run_pipeline
     cfg = obj.load(overrides)
+    if nproc > 1 or nnodes > 1 or print_command:
+        if shard_text:
+            raise click.ClickException("--shard and --nproc exclude each other (torchrun ranks are the shards)")
+        sub = ["run", "--stages", stages] + (["--force"] if force else [])
+        for ov in overrides:
+            sub += ["--set", ov]
+        args = D.cli_args_for(obj.config_path, obj.overrides, sub)
+        try:
+            shown = D.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint)
+            launch = D.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint, launcher="python")
+        except ValueError as e:
+            raise click.ClickException(str(e)) from None
+        if print_command:
+            click.echo(D.format_command(shown))
+            return
+        import subprocess
+        click.echo(f"launching: {D.format_command(shown)}", err=True)
+        rc = subprocess.call(launch)
+        if rc != 0:
+            raise click.ClickException(f"torchrun exited with status {rc}")
+        return
+    shard = D.current_shard()
+    if shard_text:
+        if shard.group:
+            raise click.ClickException("--shard inside torchrun: the ranks already are the shards")
+        try:
+            shard = D.parse_shard(shard_text)
+        except ValueError as e:
+            raise click.ClickException(str(e)) from None
     try:
-        records = run_pipeline(cfg, stages, force=force)
+        records = run_pipeline(cfg, stages, force=force, shard=shard if shard.distributed else None)
     except PipelineError as e:
         raise click.ClickException(str(e)) from None
+    if not shard.is_main or (shard.distributed and not shard.group):
+        return
     click.echo("\nsummary:")
     for r in records:
         state = f"ran in {r.seconds:.1f} s" if r.ran else "fresh (skipped)"

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
+from neurocs.distributed import Shard
 
 STAGE_ORDER = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
 
@@ -46,6 +47,7 @@ class StageContext:
     key: str                            # this artifact's key
     device: str                         # "cpu" or "cuda"
     progress: bool                      # show progress bars
+    shard: Shard = Shard()              # this process's part of the work (neurocs.distributed); Shard() = all of it
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,7 @@ class StageSpec:
     inputs: Callable[[PipelineConfig], tuple[str, ...]]  # names of upstream stages it reads, given the config
     run: Callable[[StageContext], dict]                 # does the work; returns JSON-able metrics
     title: str = ""
+    scale: str = "none"     # how it runs on several processes: "ddp" (torchrun + DDP), "shard" (parts merged), "none" (rank 0 only)
 
 
 def discover_stages() -> dict[str, StageSpec]:
@@ -208,11 +211,14 @@ def peak_rss_bytes() -> int:
 
 def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = False,
                  stages: dict[str, StageSpec] | None = None, data: DataSource | None = None,
-                 log: Callable[[str], None] | None = None) -> list[StageRunRecord]:
+                 log: Callable[[str], None] | None = None, shard: Shard | None = None) -> list[StageRunRecord]:
     """Run the selected stages in order: skip fresh ones (unless force), run stale/missing ones.
 
     A selected stage whose inputs are neither published nor selected raises a PipelineError naming the
-    upstream stage to run."""
+    upstream stage to run. ``shard`` (None = this process does everything): a torchrun rank
+    (``Shard(rank, world, group=True)``; see :func:`_run_sharded`) or an independent ``--shard i/n`` part."""
+    if shard is not None and shard.distributed:
+        return _run_sharded(cfg, selection, force, stages, data, log, shard)
     import torch
 
     log = log or (lambda s: print(s, file=sys.stderr))
@@ -254,3 +260,116 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
         log(f"[{name}] done in {seconds:.1f} s -> {ref.path}")
         records.append(StageRunRecord(name, ref.key, True, seconds, metrics or {}, ref.path))
     return records
+
+
+def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[str, StageSpec] | None,
+                 data: DataSource | None, log: Callable[[str], None] | None, shard: Shard) -> list[StageRunRecord]:
+    """run_pipeline for one of several processes.
+
+    Under torchrun (``shard.group``): rank 0 alone prepares the data, decides fresh / stale, creates the work
+    folder and publishes (the cache logic of the single-process path, in one place); it broadcasts its plan
+    and every rank runs the stage with ``ctx.shard`` (stages with ``scale == "none"`` run on rank 0 only).
+    Independent ``--shard i/n`` processes (no group) run the parts of ``scale == "shard"`` stages into the
+    shared work folder and publish nothing: a later run without ``--shard`` merges the parts and publishes."""
+    import torch
+
+    from neurocs import distributed as D
+
+    main = shard.is_main
+    user_log = log or (lambda s: print(s, file=sys.stderr))
+    log = user_log if (main or not shard.group) else (lambda s: None)
+    stages = stages if stages is not None else discover_stages()
+    chosen = parse_stage_selection(selection, stages)
+    if cfg.run.num_threads > 0:
+        torch.set_num_threads(cfg.run.num_threads)
+    device = resolve_device(cfg.run.device)
+    if shard.group:
+        if main:
+            data = data or prepare_data(cfg, progress=cfg.run.progress)
+        D.barrier(shard)
+        if not main:
+            data = data or prepare_data(cfg, generate=False, progress=False)
+    else:
+        if force:
+            raise PipelineError("--force with --shard would delete the other shards' parts; use it without --shard")
+        data = data or prepare_data(cfg, progress=cfg.run.progress)
+    decides = main or not shard.group
+    keys = stage_keys(cfg, stages, data.identity) if decides else {}
+    store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
+    records: list[StageRunRecord] = []
+    for name in chosen:
+        spec = stages[name]
+        plan: tuple = ()
+        if decides:
+            try:
+                plan = _plan_stage(cfg, spec, stages, keys, store, force, shard)
+            except PipelineError as e:
+                plan = ("error", str(e))
+        plan = D.broadcast_object(plan, shard)
+        if plan[0] == "error":
+            raise PipelineError(plan[1])
+        if plan[0] == "skip":
+            _, key, path, metrics = plan
+            log(f"[{name}] fresh ({key}), skipped")
+            records.append(StageRunRecord(name, key, False, metrics=metrics, path=Path(path)))
+            continue
+        _, key, work, inputs = plan
+        work, inputs = Path(work), {u: Path(p) for u, p in inputs.items()}
+        if spec.scale == "none" and shard.group and not main:
+            D.barrier(shard)             # rank 0 runs it alone: wait for its run ...
+            D.barrier(shard)             # ... and its publish
+            records.append(StageRunRecord(name, key, True, path=store.ref(name, key).path))
+            continue
+        run_shard = shard if spec.scale in ("ddp", "shard") else Shard()
+        log(f"[{name}] running ({key}) on {device}, {'rank' if shard.group else 'shard'} {shard}"
+            + (f" of {shard.count} processes" if shard.group else ""))
+        t0 = time.time()
+        metrics = spec.run(StageContext(cfg=cfg, section=getattr(cfg, spec.section), data=data, inputs=inputs,
+                                        work_dir=work, key=key, device=device,
+                                        progress=cfg.run.progress and (main or not shard.group), shard=run_shard))
+        seconds = time.time() - t0
+        if not shard.group:
+            log(f"[{name}] shard {shard} written to {work} in {seconds:.1f} s; when every shard is done, run "
+                f"`neurocs-pipeline run --stages {spec.number}` (without --shard) to merge and publish")
+            records.append(StageRunRecord(name, key, True, seconds, metrics or {}, work))
+            continue
+        D.barrier(shard)
+        ref = store.ref(name, key)
+        if main:
+            manifest = {"stage": name, "key": key, "inputs": {u: keys[u] for u in inputs},
+                        "data_identity": data.identity, "seconds": round(seconds, 3),
+                        "peak_rss_bytes": peak_rss_bytes(), "device": device, "processes": shard.count,
+                        "metrics": metrics or {}}
+            store.publish(ref, manifest, dump_config({spec.section: to_plain(getattr(cfg, spec.section)),
+                                                      "dataset": to_plain(cfg.dataset), "data_identity": data.identity}))
+            log(f"[{name}] done in {seconds:.1f} s on {shard.count} processes -> {ref.path}")
+        D.barrier(shard)
+        records.append(StageRunRecord(name, key, True, seconds, metrics or {}, ref.path))
+    return records
+
+
+def _plan_stage(cfg: PipelineConfig, spec: StageSpec, stages: dict[str, StageSpec], keys: dict[str, str],
+                store: ArtifactStore, force: bool, shard: Shard) -> tuple:
+    """('skip', key, path, metrics) or ('run', key, work folder, {upstream: folder}); raises PipelineError."""
+    ref = store.ref(spec.name, keys[spec.name])
+    if ref.is_complete() and not force:
+        return ("skip", ref.key, str(ref.path), ref.manifest().get("metrics", {}))
+    if not shard.group and spec.scale != "shard":
+        raise PipelineError(f"{spec.name} cannot run as independent --shard parts (only stages whose frames are "
+                            "sharded can); run it under torchrun: neurocs-pipeline run --nproc N (or --print-command)")
+    inputs: dict[str, str] = {}
+    for up in spec.inputs(cfg):
+        up_ref = store.ref(up, keys[up])
+        if not up_ref.is_complete():
+            num = stages[up].number
+            raise PipelineError(f"{spec.name} needs {up} (key {up_ref.key}), which is missing or stale: "
+                                f"run `neurocs-pipeline run --stages {num}` first (or --stages {num}-{spec.number})")
+        inputs[up] = str(up_ref.path)
+    if shard.group:
+        work = store.begin(ref, force=force)
+    else:                       # independent shards share the partial folder: never delete it here
+        if ref.path.exists() and not ref.is_complete():
+            raise PipelineError(f"{ref.path} exists without a manifest; run once without --shard to clean it up")
+        ref.partial.mkdir(parents=True, exist_ok=True)
+        work = ref.partial
+    return ("run", ref.key, str(work), inputs)

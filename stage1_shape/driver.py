@@ -19,6 +19,12 @@
 
 Everything random draws from one ``torch.Generator`` on ``ctx.device`` seeded with ``cfg.run.seed``
 (model initialization from a forked global RNG seeded likewise), so CPU runs are deterministic.
+
+Under torchrun (``ctx.shard.group``, see :mod:`neurocs.distributed`) every rank builds the same bank and
+draws the same global batch; it computes the loss of its contiguous share of the instances
+(:func:`stage1_shape.train.training_step_shard`, global denominators, world-scaled) through
+``DistributedDataParallel``; the logged terms are all-reduced. Rank 0 alone writes checkpoints, metrics
+and the artifact; a resumed run loads rank 0's checkpoint on every rank.
 """
 from __future__ import annotations
 
@@ -35,6 +41,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from neurocs import distributed as D
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.kitti import atomic_write_text
@@ -283,27 +290,52 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
     ck_path, log_path = work / CHECKPOINT, work / METRICS
     step, acc = 0, {"n": 0}
     resumed_from = None
-    if ck_path.exists():
+    shard = ctx.shard
+    ddp = shard.group and shard.distributed      # torchrun: DDP over the ranks (neurocs.distributed)
+    main = shard.is_main
+    if D.broadcast_object(ck_path.exists(), shard):   # rank 0 decides; every rank loads rank 0's checkpoint
         step, acc = _load_checkpoint(ck_path, model, opt, gen, sec, dev)
         resumed_from = step
-        _truncate_metrics(log_path, step)
-    elif log_path.exists():
+        if main:
+            _truncate_metrics(log_path, step)
+    elif main and log_path.exists():
         log_path.unlink()
+    D.barrier(shard)
+    if ddp:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        core = T.ShardStep(model, weights, sec.n_samples, sec.prior_d, shard.count)
+        # find_unused_parameters: a rank whose share has no high-quality instance gives the basis grids no
+        # gradient at all (undefined, not zero), exactly like a single-process batch without one
+        ddp_step = DDP(core, device_ids=[torch.cuda.current_device()] if dev.type == "cuda" else None,
+                       find_unused_parameters=True)
+        w_vec = torch.tensor([getattr(weights, k) for k in core.names], dtype=torch.float64)
     model.train()
     t1, c1 = time.time(), time.process_time()
     rays_done = 0
     bar = tqdm(total=sec.steps, initial=step, desc="stage1 train", disable=not ctx.progress, unit="step")
     while step < sec.steps:
         f = _set_lr(opt, sec, step)
-        res = T.training_step(model, bank, weights, instances_per_batch=sec.instances_per_batch,
-                              rays_per_instance=sec.rays_per_instance, n_samples=sec.n_samples,
-                              prior_points=sec.prior_points, prior_d=sec.prior_d, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        res.loss.backward()
-        opt.step()
+        if ddp:
+            loss_t, share, names, rays = T.training_step_shard(
+                ddp_step, core, bank, instances_per_batch=sec.instances_per_batch,
+                rays_per_instance=sec.rays_per_instance, prior_points=sec.prior_points, generator=gen,
+                rank=shard.index)
+            opt.zero_grad(set_to_none=True)
+            loss_t.backward()
+            opt.step()
+            glob = D.all_reduce_sum(share.double().cpu(), shard)          # the global unweighted terms
+            res = T.StepResult(loss_t, {k: float(v) for k, v in zip(names, glob)}, rays)
+            loss = float((glob * w_vec).sum())
+        else:
+            res = T.training_step(model, bank, weights, instances_per_batch=sec.instances_per_batch,
+                                  rays_per_instance=sec.rays_per_instance, n_samples=sec.n_samples,
+                                  prior_points=sec.prior_points, prior_d=sec.prior_d, generator=gen)
+            opt.zero_grad(set_to_none=True)
+            res.loss.backward()
+            opt.step()
+            loss = float(res.loss.detach())
         step += 1
         rays_done += res.rays
-        loss = float(res.loss.detach())
         if not math.isfinite(loss):
             raise FloatingPointError(f"stage1: loss is {loss} at step {step} (terms {res.terms})")
         acc["n"] = acc.get("n", 0) + 1
@@ -315,9 +347,10 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
             rec = {"step": step, "lr_factor": round(f, 6), **{k: v / n for k, v in acc.items()}}
             el = time.time() - t1
             rec["rays_per_s"] = round(rays_done / el, 1) if el > 0 else None
-            _append_jsonl(log_path, rec)
+            if main:
+                _append_jsonl(log_path, rec)
             acc = {"n": 0}
-        if step % sec.checkpoint_every == 0 or step == sec.steps:
+        if main and (step % sec.checkpoint_every == 0 or step == sec.steps):
             _save_checkpoint(ck_path, model, opt, gen, step, acc, sec)
         bar.update(1)
         if step % 5 == 0:
@@ -326,6 +359,8 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
             step_hook(step)
     bar.close()
     t_train, c_train = time.time() - t1, time.process_time() - c1
+    if not main:       # rank 0 alone writes the model, previews, meshes and measurements
+        return {"rank": shard.index, "train_seconds": round(t_train, 2)}
 
     # 3. model, previews, meshes
     t2 = time.time()
@@ -344,6 +379,8 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
                      "skipped_no_ray": counts["no_ray"], "steps": sec.steps, "variant": sec.variant,
                      "active_losses": weights.active(), "resumed_from_step": resumed_from,
                      "previews": len(previews), "mesh_triangles": meshes}
+    if shard.distributed:
+        metrics["processes"] = shard.count
     last = [json.loads(ln) for ln in log_path.read_text().splitlines() if ln.strip()] if log_path.exists() else []
     if last:
         metrics["final"] = {k: v for k, v in last[-1].items() if k != "step"}
@@ -370,4 +407,4 @@ def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) ->
 
 
 STAGE = StageSpec(name="stage1_shape", number=1, section="stage1", inputs=lambda cfg: (), run=run,
-                  title="category-level deformable latent-grid NeRF")
+                  title="category-level deformable latent-grid NeRF", scale="ddp")

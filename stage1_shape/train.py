@@ -50,6 +50,7 @@ __all__ = [
     "LOSS_NAMES", "LossWeights", "loss_weights", "ray_grid_hw", "crop_rays", "lidar_targets",
     "InstanceRecord", "extract_instance", "InstanceBank", "pack_bank", "sample_rays", "StepResult",
     "training_step", "render_with_points", "render_full", "EvalResult", "evaluate_bank", "is_high_quality",
+    "GlobalBatch", "draw_global_batch", "ShardStep", "term_names", "training_step_shard",
 ]
 
 LOSS_NAMES = ("occ", "rgb", "lidar", "depth", "kl", "prior")
@@ -396,6 +397,133 @@ def training_step(model: ShapeModel, bank: InstanceBank, weights: LossWeights, *
         terms["prior"] = L.dense_prior_loss(prior_sigma, prior_d)
     loss = sum(getattr(weights, k) * v for k, v in terms.items())
     return StepResult(loss, {k: float(v.detach()) for k, v in terms.items()}, I * rays_per_instance)
+
+
+# ----------------------------------------------------------------------------------------------------
+# One training step on a rank's share of the global batch (torchrun + DDP)
+# ----------------------------------------------------------------------------------------------------
+class GlobalBatch(NamedTuple):
+    """The random draws of one step for the whole global batch, in the order :func:`training_step` makes
+    them (so a rank that slices it sees exactly the samples of the single-process step)."""
+    inst: Tensor                # [I] long instances
+    pix: Tensor                 # [I, R] long pixel indices into the bank
+    eps: Tensor                 # [2, I, B] reparameterization noise (shape, colour)
+    prior_pts: Tensor | None    # [I, Q, 3] dense-prior points (None when the prior is off)
+    offsets: Tensor             # [I, R, S] stratification offsets in [0, 1)
+
+
+def draw_global_batch(bank: InstanceBank, num_bases: int, weights: LossWeights, *, instances_per_batch: int,
+                      rays_per_instance: int, n_samples: int, prior_points: int,
+                      generator: torch.Generator | None) -> GlobalBatch:
+    """Every random draw of :func:`training_step`, same shapes, same order, same generator: randperm,
+    ray sampling, z noise (``ShapeModel.encode``), dense-prior points, stratification offsets."""
+    dev = bank.dirs.device
+    N = bank.num_instances
+    I = min(instances_per_batch, N)
+    inst = torch.randperm(N, generator=generator, device=dev)[:I]
+    pix = sample_rays(bank, inst, rays_per_instance, generator)
+    eps = torch.randn((2, I, num_bases), device=dev, dtype=bank.crops.dtype, generator=generator)
+    prior = L.random_cube_points(I, prior_points, generator=generator, device=dev) if weights.prior else None
+    offsets = torch.rand((I, rays_per_instance, n_samples), device=dev, dtype=bank.dirs.dtype, generator=generator)
+    return GlobalBatch(inst, pix, eps, prior, offsets)
+
+
+class ShardStep(torch.nn.Module):
+    """The loss of one rank's instances [a, b) of a global batch, as a module for DistributedDataParallel.
+
+    ``forward`` returns (loss, terms): loss = world * (this rank's share of the global weighted loss), so
+    DDP's gradient average over ranks is the gradient of the global loss; terms [T] = this rank's share
+    of each unweighted term (sum over ranks = the single-process term). Shares use the *global*
+    denominators (e.g. the known pixels of the whole batch), which every rank computes from the global
+    draws without communication."""
+
+    def __init__(self, model: ShapeModel, weights: LossWeights, n_samples: int, prior_d: float, world: int):
+        super().__init__()
+        self.model = model
+        self.weights, self.n_samples, self.prior_d, self.world = weights, int(n_samples), float(prior_d), int(world)
+        self.names = term_names(weights)
+
+    def forward(self, crops, eps, origins, dirs, offsets, prior_pts, upd, occ_t, rgb_t, lidar_t, lidar_v,
+                depth_t, depth_v, dens: Tensor):
+        """Shapes of the rank's n instances: crops [n, 4, S, S], eps [2, n, B], origins / dirs [n, R, 3],
+        offsets [n, R, S], prior_pts [n, Q, 3] or None, upd [n] bool, targets [n, R(, 3)], dens [T]."""
+        model, weights, n_samples, prior_d = self.model, self.weights, self.n_samples, self.prior_d
+        names, world = self.names, self.world
+        mu_s, lv_s, mu_c, lv_c = model.encoder(crops)
+        z_s = mu_s + torch.exp(0.5 * lv_s) * eps[0]
+        z_c = mu_c + torch.exp(0.5 * lv_c) * eps[1]
+        lat = Latents(z_s, z_c, mu_s, lv_s, mu_c, lv_c)
+        I, R, _ = origins.shape
+        near, far, hit = ray_cube_intersection(origins, dirs)
+        t, delta = sample_along_rays(near, far, n_samples, True, None, offsets)
+        pts = origins[:, :, None, :] + t[..., None] * dirs[:, :, None, :]
+        RS = R * n_samples
+        allp = pts.reshape(I, RS, 3) if prior_pts is None else torch.cat([pts.reshape(I, RS, 3), prior_pts], 1)
+        sigma, rgb = model.query(allp, lat, upd)
+        out = composite(sigma[:, :RS].view(I, R, n_samples), rgb[:, :RS].view(I, R, n_samples, 3), pts, t, delta, hit)
+        fg = occ_t == 1
+        known = (occ_t >= 0).to(out.occupancy.dtype)
+        num = {"occ": (((out.occupancy - occ_t.to(out.occupancy.dtype).clamp(min=0.0)) ** 2) * known).sum(),
+               "rgb": (((out.rgb - rgb_t) ** 2).mean(-1) * fg.to(out.rgb.dtype)).sum()}
+        if weights.lidar:
+            num["lidar"] = (((out.nocs - lidar_t) ** 2).sum(-1) * (lidar_v & fg).to(out.nocs.dtype)).sum()
+        if weights.depth:
+            num["depth"] = (((out.nocs - depth_t) ** 2).sum(-1) * (depth_v & fg).to(out.nocs.dtype)).sum()
+        if weights.kl:
+            kl = 0.5 * (mu_s ** 2 + torch.exp(lv_s) - 1.0 - lv_s).sum(-1) + \
+                0.5 * (mu_c ** 2 + torch.exp(lv_c) - 1.0 - lv_c).sum(-1)
+            num["kl"] = kl.sum()
+        if weights.prior:
+            num["prior"] = torch.exp(-sigma[:, RS:] * prior_d).sum()
+        share = torch.stack([num[k] / dens[j] for j, k in enumerate(names)])
+        w = torch.tensor([getattr(weights, k) for k in names], dtype=share.dtype, device=share.device)
+        return world * (w * share).sum(), share.detach()
+
+
+def term_names(weights: LossWeights) -> tuple[str, ...]:
+    """The active terms in :func:`training_step`'s order."""
+    return tuple(k for k in LOSS_NAMES if k in ("occ", "rgb") or getattr(weights, k))
+
+
+def training_step_shard(step: torch.nn.Module, core: ShardStep, bank: InstanceBank, *, instances_per_batch: int,
+                        rays_per_instance: int, prior_points: int, generator: torch.Generator | None, rank: int
+                        ) -> tuple[Tensor, Tensor, tuple[str, ...], int]:
+    """One step of rank ``rank`` of ``world`` on its contiguous share of the global batch.
+
+    step: ``core`` (a :class:`ShardStep`) or the DDP module wrapping it. Returns (loss to backpropagate (world-scaled share),
+    terms [T] this rank's share of every unweighted term (all-reduce SUM over ranks = the global terms),
+    term names, rays of the global batch). Instances per rank differ by at most one; every rank needs one."""
+    from neurocs.distributed import shard_range
+
+    weights, world, n_samples = core.weights, core.world, core.n_samples
+    g = draw_global_batch(bank, core.model.num_bases, weights, instances_per_batch=instances_per_batch,
+                          rays_per_instance=rays_per_instance, n_samples=n_samples, prior_points=prior_points,
+                          generator=generator)
+    I = g.inst.shape[0]
+    if I < world:
+        raise ValueError(f"stage1: {I} instances per step cannot be shared by {world} processes "
+                         "(raise stage1.instances_per_batch or use fewer processes)")
+    occ_all = bank.occ[g.pix]
+    fg_all = occ_all == 1
+    f = torch.float32
+    dens = {"occ": (occ_all >= 0).sum().to(f).clamp(min=1.0), "rgb": fg_all.sum().to(f).clamp(min=1.0),
+            "kl": torch.tensor(float(I)), "prior": torch.tensor(float(I * prior_points))}
+    if weights.lidar:
+        dens["lidar"] = (bank.lidar_valid[g.pix] & fg_all).sum().to(f).clamp(min=1.0)
+    if weights.depth:
+        dens["depth"] = (bank.depth_valid[g.pix] & fg_all).sum().to(f).clamp(min=1.0)
+    names = core.names
+    dev = bank.dirs.device
+    den = torch.stack([dens[k].to(dev) for k in names])
+    a, b = shard_range(I, rank, world)
+    inst, pix = g.inst[a:b], g.pix[a:b]
+    n = b - a
+    origins = bank.origin[inst][:, None, :].expand(n, rays_per_instance, 3)
+    loss, terms = step(bank.crops[inst], g.eps[:, a:b], origins, bank.dirs[pix], g.offsets[a:b],
+                       None if g.prior_pts is None else g.prior_pts[a:b], bank.hq[inst], bank.occ[pix],
+                       bank.rgb[pix], bank.lidar_nocs[pix], bank.lidar_valid[pix], bank.depth_nocs[pix],
+                       bank.depth_valid[pix], den)
+    return loss, terms, names, I * rays_per_instance
 
 
 # ----------------------------------------------------------------------------------------------------

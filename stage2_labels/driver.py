@@ -5,22 +5,31 @@ anything else is an ImageSets name) writes ``labels_<split>.h5`` (schema: :mod:`
 rendering and resuming: :mod:`stage2_labels.render_labels`). On the synthetic world it then measures the
 labels against the exact NOCS (:mod:`stage2_labels.quality`): ``quality.json``, a printed table and
 ``quality_<split>.png``.
+
+Sharding (:mod:`neurocs.distributed`): with ``ctx.shard`` = i/n each process renders the contiguous block i
+of the split's fixed instance batches into ``labels_<split>.h5.shard-i-of-n``; under torchrun rank 0 then
+merges the parts (after a barrier) into ``labels_<split>.h5``; independent ``--shard`` processes leave
+their parts, and the next run without a shard merges them (rendering whatever no part holds). The batches
+are fixed, so the merged file holds the same arrays as an unsharded run.
 """
 from __future__ import annotations
 
+import functools
 import json
 import sys
+import time
 from pathlib import Path
 
 import torch
 import yaml
 
+from neurocs import distributed as D
 from neurocs import labels_h5
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.pipeline import StageContext, StageSpec
 from stage2_labels import quality as Q
-from stage2_labels.render_labels import write_label_file
+from stage2_labels.render_labels import shard_file, shard_files, write_label_file
 
 __all__ = ["STAGE", "run", "imageset_of", "stage1_key_of"]
 
@@ -54,6 +63,8 @@ def run(ctx: StageContext) -> dict:
         enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
         s1key = stage1_key_of(s1)
     config_yaml = yaml.safe_dump(to_plain(sec), sort_keys=True)
+    shard = ctx.shard
+    merges = not shard.distributed or (shard.group and shard.is_main)    # this process writes labels_<split>.h5
     metrics: dict = {"splits": {}}
     results = []
     ctx.work_dir.mkdir(parents=True, exist_ok=True)
@@ -62,24 +73,39 @@ def run(ctx: StageContext) -> dict:
         ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=sec.label_source == "lidar",
                           load_depth=sec.label_source == "completion", synthetic=False)
         out = ctx.work_dir / f"labels_{split}.h5"
+        write = functools.partial(
+            write_label_file, dataset=ds, model=model, split=split, map_size=sec.map_size,
+            box_enlarge=sec.box_enlarge, encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,
+            batch_instances=sec.batch_instances, stage1_key=s1key, config_yaml=config_yaml,
+            compression_level=sec.compression_level, device=ctx.device, progress=ctx.progress,
+            extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity, "label_source": sec.label_source},
+            source=sec.label_source)
         if out.exists():     # finished before an interruption of a later split: validate, keep
             with labels_h5.open_label_file(out) as f:
                 metrics["splits"][split] = {"instances": int(len(f["row"])), "resumed": True}
         else:
+            t0 = time.time()
+            if shard.distributed:       # this process's block of the fixed batches -> its part file
+                part = shard_file(out, shard.index, shard.count)
+                if not part.exists():
+                    with torch.inference_mode():
+                        write(part, shard=(shard.index, shard.count))
+                D.barrier(shard)
+                if not merges:
+                    continue            # rank 0 merges; independent parts wait for a run without --shard
+            parts = shard_files(out)    # parts of this or an earlier sharded run: merged, the rest rendered
             with torch.inference_mode():
-                st = write_label_file(out, ds, model, split=split, map_size=sec.map_size,
-                                      box_enlarge=sec.box_enlarge, encoder_enlarge=enc_enlarge,
-                                      crop_size=crop_size, n_samples=sec.n_samples,
-                                      batch_instances=sec.batch_instances, stage1_key=s1key,
-                                      config_yaml=config_yaml, compression_level=sec.compression_level,
-                                      device=ctx.device, progress=ctx.progress,
-                                      extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity,
-                                                   "label_source": sec.label_source},
-                                      source=sec.label_source)
-            metrics["splits"][split] = {"instances": st.num_instances, "seconds": round(st.seconds, 3),
+                st = write(out, merge_from=parts)
+            for p in parts:
+                p.unlink()
+            seconds = time.time() - t0
+            metrics["splits"][split] = {"instances": st.num_instances, "seconds": round(seconds, 3),
                                         "instances_per_s": round(st.rendered / max(st.seconds, 1e-9), 2),
                                         "resumed": st.resumed}
-        if ctx.data.synthetic:
+            if parts:
+                metrics["splits"][split].update(merged_parts=len(parts), rendered_after_merge=st.rendered,
+                                                instances_per_s=round(st.num_instances / max(seconds, 1e-9), 2))
+        if ctx.data.synthetic and merges:
             qds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, synthetic=True)
             r = Q.evaluate_label_file(out, qds, ctx.progress, panel_count=sec.panels)
             if r.panel_items:
@@ -93,9 +119,12 @@ def run(ctx: StageContext) -> dict:
     if results:
         Q.write_quality_json(ctx.work_dir / "quality.json", results)
         print(Q.format_table(results), file=sys.stderr)
+    if shard.distributed:
+        metrics["shard"] = str(shard)
+        metrics["processes" if shard.group else "shards"] = shard.count
     return metrics
 
 
 STAGE = StageSpec(name="stage2_labels", number=2, section="stage2",
                   inputs=lambda cfg: ("stage1_shape",) if cfg.stage2.label_source == "nerf" else (), run=run,
-                  title="NOCS pseudo labels (HDF5)")
+                  title="NOCS pseudo labels (HDF5)", scale="shard")

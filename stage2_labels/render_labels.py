@@ -44,7 +44,7 @@ from neurocs.dataset import InstanceView, KittiDataset, crop_pixel_centres, crop
 
 __all__ = [
     "LabelRays", "LabelMaps", "label_rays", "render_label_maps", "render_views", "visible_mask_map",
-    "WriteStats", "write_label_file", "partial_path",
+    "WriteStats", "write_label_file", "partial_path", "shard_file", "shard_files",
 ]
 
 
@@ -196,21 +196,26 @@ def partial_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".partial")
 
 
+def _check_same_job(f: h5py.File, part: Path, n: int, map_size: int, stage1_key: str, config_yaml: str,
+                    refs: list[tuple[str, int]]) -> None:
+    attrs = dict(f.attrs)
+    same = (int(attrs.get("map_size", -1)) == map_size and len(f["row"]) == n
+            and str(attrs.get("stage1_key")) == stage1_key and str(attrs.get("config")) == config_yaml)
+    if same and n:
+        fids = [x.decode() for x in f["frame_id"][...]]
+        same = fids == [r[0] for r in refs] and f["row"][...].tolist() == [r[1] for r in refs]
+    if not same:
+        raise labels_h5.LabelFileError(
+            f"{part}: partial label file of another job (instances, map size, stage-1 key or config differ); "
+            "delete it to start over")
+
+
 def _open_partial(part: Path, n: int, map_size: int, stage1_key: str, config_yaml: str,
                   refs: list[tuple[str, int]]) -> h5py.File:
     """Validate a partial file left by an interrupted run (schema, truncation, same job) and open it r+."""
     f = labels_h5.open_label_file(part, require_complete=False)   # raises LabelFileError naming the file
     try:
-        attrs = dict(f.attrs)
-        same = (int(attrs.get("map_size", -1)) == map_size and len(f["row"]) == n
-                and str(attrs.get("stage1_key")) == stage1_key and str(attrs.get("config")) == config_yaml)
-        if same and n:
-            fids = [x.decode() for x in f["frame_id"][...]]
-            same = fids == [r[0] for r in refs] and f["row"][...].tolist() == [r[1] for r in refs]
-        if not same:
-            raise labels_h5.LabelFileError(
-                f"{part}: partial label file of another job (instances, map size, stage-1 key or config differ); "
-                "delete it to start over")
+        _check_same_job(f, part, n, map_size, stage1_key, config_yaml, refs)
     finally:
         f.close()
     try:
@@ -219,15 +224,58 @@ def _open_partial(part: Path, n: int, map_size: int, stage1_key: str, config_yam
         raise labels_h5.LabelFileError(f"{part}: cannot reopen the partial label file for writing: {e}") from None
 
 
+def shard_file(path: str | Path, index: int, count: int) -> Path:
+    """The part of ``path`` that shard ``index`` of ``count`` writes: ``labels_<split>.h5.shard-i-of-n``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.shard-{index}-of-{count}")
+
+
+def shard_files(path: str | Path) -> list[Path]:
+    """Every shard part of ``path`` in its folder (finished or interrupted), sorted."""
+    path = Path(path)
+    return sorted(path.parent.glob(f"{path.name}.shard-*-of-*"))
+
+
+def _merge_rows(dst: h5py.File, srcs: Sequence[Path], n: int, B: int, S: int, stage1_key: str, config_yaml: str,
+                refs: list[tuple[str, int]]) -> int:
+    """Copy the done batches of shard parts into dst (not yet done there). Returns instances copied."""
+    copied = 0
+    done = dst["done"][...] if n else np.zeros(0, bool)
+    for src_path in srcs:
+        with labels_h5.open_label_file(src_path, require_complete=False) as src:
+            _check_same_job(src, src_path, n, S, stage1_key, config_yaml, refs)
+            sdone = src["done"][...] if n else np.zeros(0, bool)
+            names = [k for k in src.keys() if k not in ("frame_id", "row", "done")]
+            for b in range(0, n, B):
+                sl = slice(b, min(b + B, n))
+                if done[sl].all() or not sdone[sl].all():
+                    continue
+                for k in names:
+                    dst[k][sl] = src[k][sl]
+                dst.flush()                               # maps on disk before they are flagged done
+                dst["done"][sl] = True
+                done[sl] = True
+                copied += sl.stop - sl.start
+        dst.flush()
+    return copied
+
+
 def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: str, map_size: int,
                      box_enlarge: float, encoder_enlarge: float, crop_size: int, n_samples: int,
                      batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
                      device="cpu", progress: bool = True, on_batch: Callable[[int], None] | None = None,
-                     extra_attrs: dict | None = None, source: str = "nerf") -> WriteStats:
+                     extra_attrs: dict | None = None, source: str = "nerf", shard: tuple[int, int] = (0, 1),
+                     merge_from: Sequence[Path] = ()) -> WriteStats:
     """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
 
     source "nerf" renders the stage-1 ``model``; "lidar" / "completion" write the raw alternatives instead
     (:func:`raw_label_maps`; model unused, the dataset must load Lidar / depth) — the paper's "w/o NeRF" rows.
+
+    shard (i, n) with n > 1: render only the contiguous block i of n of the fixed batches
+    (:func:`neurocs.distributed.shard_range` over the batch indices) and leave ``path`` as an *unfinished*
+    part (not marked complete; ``path`` should be :func:`shard_file`). merge_from: parts whose done batches
+    are copied into this file before rendering what is still missing. Since the batches are fixed, a file
+    merged from any number of parts holds exactly the arrays of an unsharded run.
 
     on_batch(k) is called after the k-th batch of this call has been written and flagged done (tests use
     it to simulate a kill)."""
@@ -252,8 +300,15 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
         f.flush()
     rendered = batches = 0
     try:
+        if merge_from:
+            _merge_rows(f, merge_from, n, B, S, stage1_key, config_yaml, refs)
         done = f["done"][...] if n else np.zeros(0, bool)
-        todo = [b for b in range(0, n, B) if not done[b:b + B].all()]
+        starts = list(range(0, n, B))
+        if shard[1] > 1:
+            from neurocs.distributed import shard_range
+            lo, hi = shard_range(len(starts), int(shard[0]), int(shard[1]))
+            starts = starts[lo:hi]
+        todo = [b for b in starts if not done[b:b + B].all()]
         frames: dict[str, object] = {}
         bar = tqdm(total=n, initial=int(done.sum()), desc=f"stage2 labels {split}", unit="inst",
                    disable=not progress, leave=False)
@@ -291,7 +346,8 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
             if on_batch is not None:
                 on_batch(batches)
         bar.close()
-        labels_h5.mark_complete(f)
+        if shard[1] <= 1:
+            labels_h5.mark_complete(f)
     finally:
         f.close()
     os.replace(part, path)

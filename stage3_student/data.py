@@ -268,7 +268,11 @@ class BatchLoader:
 
     def __init__(self, images: ImageCache, labels: LabelSet, params: CropParams, batch_size: int, *,
                  seed: int = 0, epoch: int = 0, augment: bool = True, drop_last: bool = True,
-                 num_workers: int = 0, prefetch: int = 2, indices: np.ndarray | None = None):
+                 num_workers: int = 0, prefetch: int = 2, indices: np.ndarray | None = None,
+                 shard: tuple[int, int] = (0, 1)):
+        """shard (i, n): build only the contiguous share i of n of every global batch
+        (:func:`neurocs.distributed.shard_range`; a DDP rank's rows). ``global_sizes`` holds the size of
+        each global batch."""
         n = len(labels) if indices is None else len(indices)
         base = np.arange(len(labels)) if indices is None else np.asarray(indices)
         if augment:
@@ -279,6 +283,16 @@ class BatchLoader:
         nb = n // bs if (drop_last and n >= bs) else -(-n // bs)
         self.order = order[: nb * bs] if (drop_last and n >= bs) else order
         self.batches = [self.order[k * bs:(k + 1) * bs] for k in range(nb)]
+        self.global_sizes = [len(x) for x in self.batches]
+        self.shard = (int(shard[0]), int(shard[1]))
+        self._positions = None                          # positions into order of each (sharded) batch
+        if self.shard[1] > 1:
+            from neurocs.distributed import shard_range
+            self._positions = []
+            for k, g in enumerate(self.global_sizes):
+                a, b = shard_range(g, *self.shard)
+                self._positions.append(np.arange(k * bs + a, k * bs + b))
+            self.batches = [self.order[p] for p in self._positions]
         self.ds = _EpochDataset(images, labels, params, self.order, (seed, epoch) if augment else None)
         self.batch_size = bs
         self.num_workers = int(num_workers)
@@ -289,14 +303,21 @@ class BatchLoader:
         return len(self.batches)
 
     def _build(self, k: int) -> Batch:
+        if self._positions is not None:
+            return collate([self.ds[int(j)] for j in self._positions[k]])
         bs = self.batch_size
         return collate([self.ds[j] for j in range(k * bs, min((k + 1) * bs, len(self.order)))])
 
     def __iter__(self):
         if self.num_workers > 0:
-            dl = torch.utils.data.DataLoader(self.ds, batch_size=self.batch_size, shuffle=False, drop_last=False,
-                                             num_workers=self.num_workers, collate_fn=collate,
-                                             persistent_workers=False)
+            if self._positions is not None:
+                dl = torch.utils.data.DataLoader(self.ds, batch_sampler=[p.tolist() for p in self._positions],
+                                                 num_workers=self.num_workers, collate_fn=collate,
+                                                 persistent_workers=False)
+            else:
+                dl = torch.utils.data.DataLoader(self.ds, batch_size=self.batch_size, shuffle=False, drop_last=False,
+                                                 num_workers=self.num_workers, collate_fn=collate,
+                                                 persistent_workers=False)
             it = iter(dl)
             for _ in range(len(self)):
                 t0 = time.perf_counter()

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from neurocs import distributed as D
 from neurocs import geometry as geo
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.pipeline import StageContext, StageSpec
@@ -84,6 +85,37 @@ def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: to
         ls = score_loss(model.predict_iou(pred, tg.jac_map), tg.iou)
     total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
     return LossTerms(total, lm, ln, lu, ls), pred
+
+
+class ShardLoss(torch.nn.Module):
+    """The loss of one DDP rank's rows of a global batch (the student wrapped so that DDP sees one forward).
+
+    ``forward(batch, normals, gen, dens)`` -> (world * this rank's share of the global total, shares [5] of
+    (total, mask, nocs, unc, score)). Shares use the global denominators ``dens`` [4] = (pixels of the
+    global batch, valid NOCS pixels of the global batch (all-reduced), the same, crops of the global batch),
+    so the shares of all ranks sum to the single-process loss terms and DDP's gradient average is the
+    gradient of the global loss. The PnP of the score targets runs on the rank's rows only, with the rank's
+    rows of the global size-noise draws ``normals``."""
+
+    def __init__(self, model: Student, sec, opts: PnPOptions, world: int):
+        super().__init__()
+        self.model, self.sec, self.opts, self.world = model, sec, opts, int(world)
+
+    def forward(self, batch, normals, gen, dens):
+        sec, model = self.sec, self.model
+        pred = model(batch.crops)
+        v = batch.nocs_valid.to(pred.nocs.dtype)
+        lm = ((pred.fg_prob - batch.mask) ** 2).sum() / dens[0]
+        ln = (((pred.nocs - batch.nocs) ** 2).sum(-1) * v).sum() / dens[1]
+        err = (pred.nocs.detach() - batch.nocs).abs().mean(-1)
+        lu = ((err * torch.exp(-pred.log_sigma) + pred.log_sigma) * v.to(pred.log_sigma.dtype)).sum() / dens[2]
+        ls = torch.zeros((), device=lm.device)
+        if sec.score_head:
+            tg = pnp_on_batch(pred, batch, sec.size_noise, None, self.opts, gen, normals=normals)
+            iou = model.predict_iou(pred, tg.jac_map)
+            ls = ((iou - tg.iou.to(iou)) ** 2).sum() / dens[3]
+        total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
+        return self.world * total, torch.stack([total, lm, ln, lu, ls.to(total.dtype)]).detach()
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -173,35 +205,56 @@ class TrainResult:
 
 
 def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, device: str = "cpu", seed: int = 0,
-                  progress: bool = False, val_sets: dict | None = None, stop_after_epoch: int | None = None) -> TrainResult:
+                  progress: bool = False, val_sets: dict | None = None, stop_after_epoch: int | None = None,
+                  shard: D.Shard = D.Shard()) -> TrainResult:
     """Train (or resume) the student. val_sets: {prefix: (LabelSet, ImageCache)} evaluated each
-    ``val_every`` epochs. stop_after_epoch simulates a kill after that many epochs (tests)."""
+    ``val_every`` epochs. stop_after_epoch simulates a kill after that many epochs (tests).
+
+    shard: under torchrun (``shard.group``) every rank builds only its rows of each global batch of
+    ``sec.batch_size`` crops and trains through DistributedDataParallel (:class:`ShardLoss`); BatchNorm is
+    synchronized (SyncBatchNorm) on CUDA; on CPU torch has no SyncBatchNorm, so each rank normalizes over
+    its own rows. Rank 0 alone validates and writes checkpoint and metrics; all ranks resume from them."""
     from tqdm import tqdm
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
+    ddp = shard.group and shard.distributed
+    main = shard.is_main
     torch.manual_seed(seed)
     model = build_student(sec).to(device).to(memory_format=torch.channels_last)
+    if ddp and torch.device(device).type == "cuda":
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
     params = CropParams.from_config(sec, augment=True)
     steps_per_epoch = max(1, len(labels) // sec.batch_size) if len(labels) >= sec.batch_size else 1
     total = steps_per_epoch * sec.epochs
     ck_path = work_dir / "checkpoint.pt"
     start, history = 0, []
-    if ck_path.exists():
+    if D.broadcast_object(ck_path.exists(), shard):      # rank 0 decides; every rank loads its checkpoint
         ck = torch.load(ck_path, map_location="cpu", weights_only=True)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start, history = int(ck["epoch"]), list(ck["history"])
+    D.barrier(shard)
     opts = pnp_options(sec)
+    if ddp:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        if min(sec.batch_size, len(labels)) < shard.count:
+            raise ValueError(f"stage 3: a batch of {min(sec.batch_size, len(labels))} crops cannot be shared by "
+                             f"{shard.count} processes")
+        core = ShardLoss(model, sec, opts, shard.count)
+        ddp_loss = DDP(core, device_ids=[torch.cuda.current_device()] if torch.device(device).type == "cuda" else None,
+                       find_unused_parameters=True)
     val_sets = val_sets or {}
     t_start = time.perf_counter()
     bar = tqdm(total=total, initial=start * steps_per_epoch, desc="stage3 train", disable=not progress)
     for epoch in range(start, sec.epochs):
         model.train()
         loader = BatchLoader(images, labels, params, sec.batch_size, seed=seed, epoch=epoch, augment=True,
-                             drop_last=True, num_workers=sec.num_workers, prefetch=sec.prefetch)
+                             drop_last=True, num_workers=sec.num_workers, prefetch=sec.prefetch,
+                             shard=(shard.index, shard.count) if ddp else (0, 1))
         rng = np.random.default_rng([seed, epoch, 11])
-        gen = torch.Generator().manual_seed(seed * 100003 + epoch)
+        # the PnP proposals of rank r (r > 0) come from a generator of their own
+        gen = torch.Generator().manual_seed(seed * 100003 + epoch + 1_000_003 * shard.index)
         sums = np.zeros(5)
         n = 0
         t0 = time.perf_counter()
@@ -209,6 +262,15 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
             step = epoch * steps_per_epoch + k
             for g in opt.param_groups:
                 g["lr"] = sec.lr * lr_factor(step, total, sec.warmup_frac)
+            if ddp:
+                vals = _ddp_step(ddp_loss, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard)
+                if not np.isfinite(vals[0]):
+                    raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: {vals.tolist()}")
+                sums += vals
+                n += 1
+                bar.update(1)
+                bar.set_postfix(loss=f"{sums[0] / n:.4f}")
+                continue
             terms, _ = compute_losses(model, batch.to(device), sec, rng, gen, opts)
             if not torch.isfinite(terms.total):
                 raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: "
@@ -225,20 +287,41 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
         rec = {"epoch": epoch + 1, "loss": float(avg[0]), "mask": float(avg[1]), "nocs": float(avg[2]),
                "unc": float(avg[3]), "score": float(avg[4]), "lr": float(opt.param_groups[0]["lr"]), "seconds": dt,
                "crops_per_s": n * sec.batch_size / max(dt, 1e-9), "data_wait_frac": loader.wait_s / max(dt, 1e-9)}
-        if (epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs:
+        if ddp:
+            rec["processes"] = shard.count
+        if main and ((epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs):
             for prefix, (vl, vi) in val_sets.items():
                 for k2, v in evaluate_student(model, vl, vi, sec, device, sec.val_tta, seed).items():
                     rec[f"{prefix}_{k2}"] = float(v)
         history.append(rec)
-        _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                      "history": history}, ck_path)
-        _atomic_text(work_dir / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+        if main:
+            _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                          "history": history}, ck_path)
+            _atomic_text(work_dir / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+        D.barrier(shard)
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch and epoch + 1 < sec.epochs:
             bar.close()
             raise KeyboardInterrupt(f"stage 3: stopped after epoch {epoch + 1} (simulated kill)")
     bar.close()
     model.eval()
     return TrainResult(model, history, time.perf_counter() - t_start, start)
+
+
+def _ddp_step(ddp_loss, opt, batch, global_size: int, rng: np.random.Generator, gen: torch.Generator, sec,
+              shard: D.Shard) -> np.ndarray:
+    """One DDP step on this rank's rows of a global batch of ``global_size`` crops. Every rank draws the
+    global batch's size noise (same rng) and keeps its rows. Returns the global (total, mask, nocs, unc,
+    score) — the all-reduced shares."""
+    a, b = D.shard_range(global_size, shard.index, shard.count)
+    normals = rng.standard_normal((global_size, 3))[a:b] if sec.score_head else None
+    pixels = float(global_size * batch.mask.shape[1] * batch.mask.shape[2])
+    valid = float(D.all_reduce_sum(batch.nocs_valid.sum().double().cpu().reshape(1), shard)[0])
+    dens = torch.tensor([pixels, max(valid, 1.0), max(valid, 1.0), float(global_size)], device=batch.crops.device)
+    loss, share = ddp_loss(batch, normals, gen, dens)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return D.all_reduce_sum(share.double().cpu(), shard).numpy()
 
 
 def run(ctx: StageContext) -> dict:
@@ -254,12 +337,17 @@ def run(ctx: StageContext) -> dict:
     if val_path.exists():
         vl = LabelSet.load(val_path)
         val_sets["labels"] = (vl, ImageCache(ds_train.train_dir / cfg.dataset.image_dir, vl.frame_id))
-    if ctx.data.synthetic:
+    if ctx.data.synthetic and ctx.shard.is_main:
         ds_val = KittiDataset(ctx.data.root, cfg.dataset.val_split, cfg.dataset, load_lidar=False, load_depth=False,
                               synthetic=True)
         val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress)
+    shard = ctx.shard
+    if not shard.is_main:
+        val_sets = {}                       # rank 0 alone validates
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,
-                        progress=ctx.progress, val_sets=val_sets)
+                        progress=ctx.progress, val_sets=val_sets, shard=shard)
+    if not shard.is_main:
+        return {"rank": shard.index, "train_seconds": round(res.seconds, 2)}
     meta = {"crop_size": sec.crop_size, "enlarge": sec.enlarge, "mask_context": sec.mask_context,
             "backbone": sec.backbone, "train_instances": len(labels), "epochs": sec.epochs,
             "labels_file": train_path.name, "key": ctx.key, **res.model.meta}
@@ -269,9 +357,11 @@ def run(ctx: StageContext) -> dict:
     last = res.history[-1] if res.history else {}
     out = {"train_instances": len(labels), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
            "resumed_from_epoch": res.resumed_from}
+    if shard.distributed:
+        out["processes"] = shard.count
     out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in last.items() if k != "epoch"})
     return out
 
 
 STAGE = StageSpec(name="stage3_student", number=3, section="stage3", inputs=lambda cfg: ("stage2_labels",), run=run,
-                  title="crop NOCS student (ResNet, mask / NOCS / uncertainty / IoU-score heads)")
+                  title="crop NOCS student (ResNet, mask / NOCS / uncertainty / IoU-score heads)", scale="ddp")

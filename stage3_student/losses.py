@@ -112,17 +112,22 @@ def box_iou_pairs(loc_a, dims_a, ry_a, loc_b, dims_b, ry_b) -> np.ndarray:
     return out
 
 
-def pnp_on_batch(pred: StudentPrediction, batch: Batch, size_noise: float, rng: np.random.Generator,
-                 opts: PnPOptions = PnPOptions(), generator: torch.Generator | None = None) -> ScoreTargets:
+def pnp_on_batch(pred: StudentPrediction, batch: Batch, size_noise: float, rng: np.random.Generator | None,
+                 opts: PnPOptions = PnPOptions(), generator: torch.Generator | None = None,
+                 normals: np.ndarray | None = None) -> ScoreTargets:
     """Solve the 4-DoF PnP of every crop from the (detached) prediction, with the GT size perturbed by
-    ``exp(size_noise * N(0, 1))`` per dimension; IoU with the GT box; Jacobian map at the solution."""
+    ``exp(size_noise * N(0, 1))`` per dimension; IoU with the GT box; Jacobian map at the solution.
+    normals [B, 3]: the N(0, 1) draws to use (a DDP rank's rows of the global batch's draws); None = draw
+    them from rng."""
     B, S = pred.nocs.shape[:2]
     nocs = pred.nocs.detach().float().cpu()
     w = pred.weight.detach().float().cpu()
     fg = pred.fg_prob.detach().float().cpu()
     box = batch.box.cpu().numpy()
     dims_gt = box[:, :3]
-    dims = dims_gt * np.exp(size_noise * rng.standard_normal((B, 3)))
+    if normals is None:
+        normals = rng.standard_normal((B, 3))
+    dims = dims_gt * np.exp(size_noise * np.asarray(normals, np.float64).reshape(B, 3))
     lhw = geo.dims_hwl_to_lhw(dims)
     p_norm, b = crop_correspondences(batch.window.cpu().numpy(), batch.P2.cpu().numpy(), S)
     st = max(int(opts.stride), 1)

@@ -14,6 +14,11 @@ solves all detections of the split in big batches, and writes side-by-side varia
     eval.json, eval_table.txt, pr_<split>.png, pictures/<split>_<fid>.png
 
 Detections that cannot be solved keep the detector's row and are counted by reason (metrics).
+
+Under torchrun (``ctx.shard.group``) each rank gathers the correspondences (student forward passes) of
+its contiguous block of frames; the blocks are all-gathered in frame order, rank 0 solves every detection
+with the one seeded generator of the unsharded run and broadcasts the solutions, each rank runs the score
+head on its own frames, and rank 0 writes, evaluates and draws -- the same files as one process.
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from neurocs import distributed as D
 from neurocs import geometry as geo
 from neurocs import kitti
 from neurocs import viz
@@ -266,6 +272,11 @@ def run(ctx: StageContext) -> dict:
         student.eval()
     primary = "pnp_fusion" if sec.fusion else "pnp"
     work = ctx.work_dir
+    shard = ctx.shard
+    if shard.distributed and not shard.group:
+        raise PipelineError("stage4 shards need a process group (the score head runs at the PnP solution of all "
+                            "detections): run it under torchrun, e.g. neurocs-pipeline run --stages 4 --nproc N, or "
+                            "several nodes with --nnodes / --print-command")
     label_dir = ctx.data.root / "training" / "label_2"
     all_eval, metrics, tables = {}, {"primary": primary, "nocs_source": sec.nocs_source}, []
     for split in sec.splits:
@@ -281,7 +292,10 @@ def run(ctx: StageContext) -> dict:
         pictures = set(pick_pictures(sd, sec.pictures))
         nocs_pics: dict[str, np.ndarray] = {}
         t_gather = time.perf_counter()
+        lo, hi = shard.range(len(sd.frame_ids))      # this rank's block of frames (all of them unsharded)
         for fi, fid in enumerate(tqdm(sd.frame_ids, desc=f"stage4 {split}: correspondences", disable=not ctx.progress)):
+            if not lo <= fi < hi:
+                continue
             det = sd.dets[fid]
             idx = np.flatnonzero(sd.frame_of == fi)
             if len(det) == 0 and fid not in pictures:
@@ -312,6 +326,8 @@ def run(ctx: StageContext) -> dict:
                 elif use_student and fid in preds:
                     nocs_pics[fid] = _paste_student_nocs(frame.image.shape[:2], *preds[fid], sec.fg_threshold)
         gather_s = time.perf_counter() - t_gather
+        if shard.distributed:       # every rank gets all correspondences, in frame order
+            corr, pre, nocs_pics = _merge_gathered(corr, pre, nocs_pics, sd, shard)
 
         # ---- solve
         variants: dict[str, dict[str, kitti.Labels]] = {}
@@ -325,11 +341,11 @@ def run(ctx: StageContext) -> dict:
                                "gather_seconds": round(gather_s, 3)}
         primary_sol = None
         for prefix, src in sources:
-            sol = _solve(corr[src], pre[src], sd, sec, _seed(cfg, f"{split}/{src}"), ctx.device)
+            sol = _solve_on_main(corr[src], pre[src], sd, sec, _seed(cfg, f"{split}/{src}"), ctx.device, shard)
             ok = sol.status == L.SOLVED
             score = sd.score.copy()
             if src == "student" and sec.use_score_head:
-                score = _iou_scores(student, jacobian_map, preds, sd, sol, ctx.device) * sd.score
+                score = _shared_iou_scores(student, jacobian_map, preds, sd, sol, ctx.device, shard) * sd.score
             variants[f"{prefix}pnp"] = variant_rows(sd, sol.status, sol.yaw, sol.center, sd.dims, score)
             fc, fd, k = _fused(sd, sol)
             variants[f"{prefix}pnp_fusion"] = variant_rows(sd, sol.status, sol.yaw, fc, fd, score)
@@ -347,11 +363,14 @@ def run(ctx: StageContext) -> dict:
             if prefix == "":
                 primary_sol = sol
         if use_student and sec.tta_flip:
-            sol = _solve(corr["student_no_tta"], pre["student_no_tta"], sd, sec, _seed(cfg, f"{split}/no_tta"), ctx.device)
-            score = (_iou_scores(student, jacobian_map, preds_no_tta, sd, sol, ctx.device) * sd.score
+            sol = _solve_on_main(corr["student_no_tta"], pre["student_no_tta"], sd, sec, _seed(cfg, f"{split}/no_tta"),
+                                 ctx.device, shard)
+            score = (_shared_iou_scores(student, jacobian_map, preds_no_tta, sd, sol, ctx.device, shard) * sd.score
                      if sec.use_score_head else sd.score.copy())
             fc, fd, _ = _fused(sd, sol)
             variants["pnp_fusion_no_tta"] = variant_rows(sd, sol.status, sol.yaw, fc, fd, score)
+        if not shard.is_main:
+            continue                # rank 0 alone writes, evaluates and draws
 
         # ---- write, evaluate
         split_eval = {}
@@ -379,6 +398,10 @@ def run(ctx: StageContext) -> dict:
             kitti.write_png(work / "pictures" / f"{split}_{fid}.png", pic)
         split_metrics["seconds"] = round(time.perf_counter() - t_split, 3)
         metrics[split] = split_metrics
+    if not shard.is_main:
+        return {"rank": shard.index}
+    if shard.distributed:
+        metrics["processes"] = shard.count
     (work / "eval.json").write_text(json.dumps(all_eval, indent=1))
     table = "\n\n".join(tables)
     (work / "eval_table.txt").write_text(table + "\n")
@@ -434,6 +457,45 @@ def _iou_scores(student, jacobian_map, preds, sd: SplitDetections, sol: L.SolveO
     return out
 
 
+def _merge_gathered(corr: dict, pre: dict, nocs_pics: dict, sd: SplitDetections, shard: D.Shard):
+    """All ranks' correspondences (each rank gathered a contiguous block of frames, so concatenating in rank
+    order restores the frame order), pre-statuses (from the owner of each detection) and NOCS pictures."""
+    parts = D.all_gather_object((corr, pre, nocs_pics), shard)
+    nf = len(sd.frame_ids)
+    out_corr = {k: [c for p in parts for c in p[0][k]] for k in corr}
+    out_pre = {}
+    for k in pre:
+        arr = np.zeros_like(pre[k])
+        for r, p in enumerate(parts):
+            a, b = D.shard_range(nf, r, shard.count)
+            own = (sd.frame_of >= a) & (sd.frame_of < b)
+            arr[own] = p[1][k][own]
+        out_pre[k] = arr
+    pics = {}
+    for p in parts:
+        pics.update(p[2])
+    return out_corr, out_pre, pics
+
+
+def _solve_on_main(corrs, pre, sd: SplitDetections, sec, seed, device, shard: D.Shard) -> L.SolveOutput:
+    """:func:`_solve` on rank 0 (one generator over all detections in order, as unsharded), broadcast."""
+    if not shard.distributed:
+        return _solve(corrs, pre, sd, sec, seed, device)
+    return D.broadcast_object(_solve(corrs, pre, sd, sec, seed, device) if shard.is_main else None, shard)
+
+
+def _shared_iou_scores(student, jacobian_map, preds, sd: SplitDetections, sol: L.SolveOutput, device: str,
+                       shard: D.Shard) -> np.ndarray:
+    """:func:`_iou_scores` of each rank's own frames (1 elsewhere), multiplied over ranks (exact: x * 1 = x)."""
+    own = _iou_scores(student, jacobian_map, preds, sd, sol, device)
+    if not shard.distributed:
+        return own
+    out = np.ones_like(own)
+    for p in D.all_gather_object(own, shard):
+        out = out * p
+    return out
+
+
 STAGE = StageSpec(name="stage4_localize", number=4, section="stage4",
                   inputs=lambda cfg: ("stage3_student",) if cfg.stage4.nocs_source == "student" else (),
-                  run=run, title="localize: PnP from NOCS, score, scale fusion, KITTI results")
+                  run=run, title="localize: PnP from NOCS, score, scale fusion, KITTI results", scale="shard")

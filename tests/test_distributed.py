@@ -1,0 +1,427 @@
+"""Scaling out (neurocs.distributed): DDP training of stages 1 and 3, frame shards of stages 2 and 4.
+
+Multi-process tests start real processes with torchrun's environment variables (RANK, WORLD_SIZE,
+LOCAL_RANK, MASTER_ADDR=127.0.0.1, a free MASTER_PORT) and join a gloo group over loopback; the worker is
+this file run as a script (``python tests/test_distributed.py '<json job>'``).
+
+Tolerances (measured on the 2-core CPU machine; see the README section "Scaling out and real KITTI"):
+* stage 1, 2 ranks vs 1 process, same global batch: the same samples and the same loss formula; only the
+  order of floating-point sums differs (per-rank partial sums, the gradient all-reduce), so losses agree
+  to ~1e-6 relative over the first steps; we allow 1e-4 (Adam divides by sqrt(v), which amplifies
+  rounding where v is tiny).
+* stage 3, 2 ranks vs the same per-shard computation in one process: ~1e-6 (same reasons). Against a
+  plain single process it is NOT exact, for two documented reasons: on CPU torch has no SyncBatchNorm, so
+  BatchNorm normalizes over each rank's half batch; and the in-loop PnP draws its random proposals per
+  rank's rows. The gap is bounded loosely (first-epoch losses within 10 %).
+* stages 2 and 4: sharded outputs equal unsharded ones exactly (every HDF5 dataset and attribute; result
+  files byte for byte; eval.json equal).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+from neurocs import distributed as D  # noqa: E402
+from neurocs.config import load_config  # noqa: E402
+from neurocs.pipeline import DataSource, StageContext  # noqa: E402
+
+# The tiny stage-1 configuration of tests/test_stage1_driver.py, with 4 instances per step (2 per rank).
+TINY1 = ["stage1.levels=[4, 8]", "stage1.num_bases=2", "stage1.hidden=16", "stage1.encoder_width=8",
+         "stage1.crop_size=16", "stage1.ray_max_side=16", "stage1.n_samples=8", "stage1.rays_per_instance=16",
+         "stage1.instances_per_batch=5", "stage1.prior_points=32", "stage1.steps=6", "stage1.log_every=1",
+         "stage1.checkpoint_every=3", "stage1.preview_instances=1", "stage1.mesh_instances=0",
+         "stage1.mesh_resolution=8", "stage1.mesh_threshold=0.5", "stage1.eval_instances=2",
+         "stage1.eval_n_samples=8", "run.progress=false", "run.device=cpu"]
+TINY3 = ["run.device=cpu", "run.progress=false", "stage3.crop_size=32", "stage3.batch_size=8",
+         "stage3.decoder_channels=32", "stage3.score_channels=32", "stage3.bf16=false", "stage3.epochs=1",
+         "stage3.prefetch=0"]
+TINY2 = ["run.device=cpu", "run.progress=false", "stage2.map_size=16", "stage2.n_samples=8",
+         "stage2.batch_instances=2", "stage2.panels=0"]
+TINY4 = ["run.device=cpu", "run.progress=false", "stage4.pictures=1", "stage4.fg_threshold=0.3",
+         "stage4.splits=[train, val]"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# launching workers
+# ----------------------------------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch(world: int, job: dict, timeout: float = 300.0) -> None:
+    """Run ``job`` in ``world`` processes joined by a gloo group on loopback (torchrun's variables)."""
+    port = _free_port()
+    procs = []
+    for rank in range(world):
+        env = dict(os.environ, MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                   WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world), OMP_NUM_THREADS="1",
+                   PYTHONPATH=os.pathsep.join([str(REPO), str(HERE), os.environ.get("PYTHONPATH", "")]))
+        procs.append(subprocess.Popen([sys.executable, str(Path(__file__).resolve()), json.dumps(job)], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    outs = []
+    try:
+        for p in procs:
+            out, _ = p.communicate(timeout=timeout)
+            outs.append(out)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for r, (p, out) in enumerate(zip(procs, outs)):
+        assert p.returncode == 0, f"rank {r} failed ({p.returncode}):\n{out[-4000:]}"
+
+
+def _worker(job: dict) -> None:
+    """One rank: join the group, run the job's stage with ctx.shard = this rank."""
+    torch.set_num_threads(1)
+    shard = D.init_from_env("cpu")
+    assert shard.group and shard.count == int(os.environ["WORLD_SIZE"])
+    try:
+        cfg = load_config(None, job["overrides"])
+        data = DataSource(Path(job["root"]), Path(job["root"]) / "detections", "test", job.get("synthetic", True))
+        inputs = {k: Path(v) for k, v in job.get("inputs", {}).items()}
+        kind = job["kind"]
+        if kind == "stage3":
+            from stage3_student.data import ImageCache, LabelSet
+            from stage3_student.driver import train_student
+            L = LabelSet.load(Path(job["labels"]))
+            imgs = ImageCache(Path(job["root"]) / "training" / "image_2", L.frame_id)
+            train_student(cfg.stage3, L, imgs, Path(job["work"]), seed=cfg.run.seed, shard=shard)
+        else:
+            mod = {"stage1": "stage1_shape", "stage2": "stage2_labels", "stage4": "stage4_localize"}[kind]
+            import importlib
+            drv = importlib.import_module(f"{mod}.driver")
+            sec = getattr(cfg, drv.STAGE.section)
+            drv.STAGE.run(StageContext(cfg=cfg, section=sec, data=data, inputs=inputs, work_dir=Path(job["work"]),
+                                       key="test", device="cpu", progress=False, shard=shard))
+        D.barrier(shard)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+# ----------------------------------------------------------------------------------------------------
+# fixtures
+# ----------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    """A 4-frame synthetic world at <data root>/<identity>, so the pipeline finds it without generating."""
+    from neurocs.synth import generate_world, world_identity
+    scfg = dataclasses.replace(load_config(None).synth, frames=4)
+    root = tmp_path_factory.mktemp("dist_data") / world_identity(scfg)
+    generate_world(scfg, root, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def box_world(tmp_path_factory):
+    from box_world import write_label_h5, write_world
+    root = tmp_path_factory.mktemp("dist_boxworld")
+    w = write_world(root, 8, cars_per_frame=3, width=320, height=128, seed=3, val_frames=0)
+    lab = root / "labels"
+    lab.mkdir()
+    n = write_label_h5(lab / "labels_train.h5", root, w, sorted(w), "train", map_size=48)
+    assert n >= 16
+    return root, lab
+
+
+# ----------------------------------------------------------------------------------------------------
+# pure helpers
+# ----------------------------------------------------------------------------------------------------
+def test_shard_range_tiles_in_order():
+    for n in (0, 1, 5, 7, 64):
+        for c in (1, 2, 3, 8):
+            blocks = [D.shard_range(n, i, c) for i in range(c)]
+            assert blocks[0][0] == 0 and blocks[-1][1] == n
+            assert all(a[1] == b[0] for a, b in zip(blocks, blocks[1:]))
+            sizes = [b - a for a, b in blocks]
+            assert max(sizes) - min(sizes) <= 1
+    assert D.shard_range(5, 0, 2) == (0, 2) and D.shard_range(5, 1, 2) == (2, 5)   # 5*1//2 = 2
+    assert D.parse_shard("1/4") == D.Shard(1, 4, False)
+    for bad in ("4/4", "1", "a/b", "-1/2"):
+        with pytest.raises(ValueError):
+            D.parse_shard(bad)
+
+
+def test_torchrun_command_and_print_command(tmp_path):
+    from click.testing import CliRunner
+    from neurocs.cli import main
+    cmd = D.torchrun_command(4, ["run", "--stages", "1"])
+    assert cmd == ["torchrun", "--standalone", "--nnodes=1", "--nproc_per_node=4", "-m", "neurocs.distributed",
+                   "run", "--stages", "1"]
+    multi = D.torchrun_command(8, ["run"], nnodes=2, rdzv_endpoint="node0:29400")
+    assert "--nnodes=2" in multi and "--rdzv_endpoint=node0:29400" in multi and "--rdzv_backend=c10d" in multi
+    with pytest.raises(ValueError, match="rendezvous"):
+        D.torchrun_command(8, ["run"], nnodes=2)
+    cfg = tmp_path / "p.yaml"
+    cfg.write_text("run:\n  name: x\n")
+    r = CliRunner().invoke(main, ["--config", str(cfg), "--set", "stage1.steps=5", "run", "--stages", "1",
+                                  "--nproc", "2", "--print-command", "--set", "run.seed=3"])
+    assert r.exit_code == 0, r.output
+    assert r.output.strip() == (f"torchrun --standalone --nnodes=1 --nproc_per_node=2 -m neurocs.distributed "
+                                f"--config {cfg.resolve()} --set stage1.steps=5 run --stages 1 --set run.seed=3")
+
+
+# ----------------------------------------------------------------------------------------------------
+# stage 1: DDP
+# ----------------------------------------------------------------------------------------------------
+def _jsonl(p: Path) -> list[dict]:
+    return [json.loads(s) for s in p.read_text().splitlines() if s.strip()]
+
+
+def test_stage1_shard_step_world1_equals_training_step(world):
+    """The shard step of one rank of one (no DDP) reproduces training_step: same draws, same loss."""
+    from stage1_shape import driver as S1
+    from stage1_shape import train as T
+    from neurocs.dataset import KittiDataset
+    cfg = load_config(None, TINY1)
+    sec = cfg.stage1
+    ds = KittiDataset(world, "train", cfg.dataset, load_lidar=False, load_depth=False, synthetic=True)
+    recs, _ = S1.extract_records(ds, sec, False, "t")
+    bank = T.pack_bank(recs, "cpu", use_lidar=False, use_depth=False)
+    w = S1.section_loss_weights(sec)
+    model = S1.build_model(sec, 0)
+    kw = dict(instances_per_batch=sec.instances_per_batch, rays_per_instance=sec.rays_per_instance,
+              prior_points=sec.prior_points)
+    a = T.training_step(model, bank, w, n_samples=sec.n_samples, prior_d=sec.prior_d,
+                        generator=torch.Generator().manual_seed(5), **kw)
+    core = T.ShardStep(model, w, sec.n_samples, sec.prior_d, 1)
+    loss, share, names, rays = T.training_step_shard(core, core, bank, generator=torch.Generator().manual_seed(5),
+                                                     rank=0, **kw)
+    assert rays == a.rays and names == tuple(a.terms)
+    for k, v in zip(names, share.tolist()):
+        assert v == pytest.approx(a.terms[k], rel=1e-6, abs=1e-9), k
+    assert float(loss.detach()) == pytest.approx(float(a.loss.detach()), rel=1e-6)
+    g1 = torch.autograd.grad(a.loss, list(model.parameters()), allow_unused=True)
+    g2 = torch.autograd.grad(loss, list(model.parameters()), allow_unused=True)
+    for x, y in zip(g1, g2):
+        assert (x is None) == (y is None)
+        if x is not None:
+            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-8)
+
+
+def test_stage1_two_ranks_match_one_process(world, tmp_path):
+    from stage1_shape import driver as S1
+    cfg = load_config(None, TINY1)
+    one = tmp_path / "one"
+    one.mkdir()
+    torch.set_num_threads(1)
+    S1.run(StageContext(cfg=cfg, section=cfg.stage1, data=DataSource(world, world / "detections", "t", True),
+                        inputs={}, work_dir=one, key="t", device="cpu", progress=False))
+    two = tmp_path / "two"
+    two.mkdir()
+    launch(2, {"kind": "stage1", "root": str(world), "work": str(two), "overrides": TINY1})
+    a, b = _jsonl(one / S1.METRICS), _jsonl(two / S1.METRICS)
+    a = [r for r in a if "loss" in r]
+    b = [r for r in b if "loss" in r]
+    assert [r["step"] for r in a] == [r["step"] for r in b] == list(range(1, 7))
+    worst = 0.0
+    for ra, rb in zip(a, b):
+        for k in ("loss", "occ", "rgb", "kl", "prior"):
+            worst = max(worst, abs(ra[k] - rb[k]) / max(abs(ra[k]), 1e-12))
+            assert rb[k] == pytest.approx(ra[k], rel=1e-4), (ra["step"], k, ra[k], rb[k])
+    print(f"stage1: worst relative loss difference over 6 steps, 2 ranks vs 1: {worst:.2e}")
+    from stage1_shape.checkpoint import load_shape_model
+    m1, _ = load_shape_model(one / "model.pt", "cpu")
+    m2, _ = load_shape_model(two / "model.pt", "cpu")
+    for (k, x), (_, y) in zip(m1.state_dict().items(), m2.state_dict().items()):
+        torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-5, msg=lambda s: f"{k}: {s}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# stage 3: DDP
+# ----------------------------------------------------------------------------------------------------
+def _reference_per_shard_epoch(sec, labels, images, world_size: int, seed: int = 0) -> tuple[dict, dict]:
+    """One epoch in one process doing what world_size DDP ranks do: each global batch split into the ranks'
+    rows, each row block through ShardLoss (its own BatchNorm statistics, its own PnP generator), the
+    shares summed, one optimizer step. Returns (epoch means of the 5 terms, final state dict)."""
+    from stage3_student.data import Batch, BatchLoader, CropParams
+    from stage3_student.driver import ShardLoss, build_student, lr_factor, pnp_options
+    torch.manual_seed(seed)
+    model = build_student(sec).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
+    steps = max(1, len(labels) // sec.batch_size)
+    loader = BatchLoader(images, labels, CropParams.from_config(sec, augment=True), sec.batch_size, seed=seed,
+                         epoch=0, augment=True, drop_last=True, prefetch=0)
+    rng = np.random.default_rng([seed, 0, 11])
+    gens = [torch.Generator().manual_seed(seed * 100003 + 0 + 1_000_003 * r) for r in range(world_size)]
+    core = ShardLoss(model, sec, pnp_options(sec), 1)
+    sums = np.zeros(5)
+    for k, batch in enumerate(loader):
+        for g in opt.param_groups:
+            g["lr"] = sec.lr * lr_factor(k, steps * sec.epochs, sec.warmup_frac)
+        G = len(batch)
+        normals = rng.standard_normal((G, 3))
+        valid = float(batch.nocs_valid.sum())
+        dens = torch.tensor([G * batch.mask.shape[1] * batch.mask.shape[2], max(valid, 1.0), max(valid, 1.0), float(G)])
+        total, shares = 0.0, torch.zeros(5, dtype=torch.float64)
+        for r in range(world_size):
+            a, b = D.shard_range(G, r, world_size)
+            part = Batch(**{f: getattr(batch, f)[a:b] for f in batch.__dataclass_fields__})
+            loss, share = core(part, normals[a:b], gens[r], dens)
+            total = total + loss
+            shares += share.double()
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        sums += shares.numpy()
+    avg = sums / len(loader)
+    return dict(zip(("loss", "mask", "nocs", "unc", "score"), avg.tolist())), model.state_dict()
+
+
+def test_stage3_two_ranks_match_per_shard_reference_and_approach_one_process(box_world, tmp_path):
+    from stage3_student.data import ImageCache, LabelSet
+    from stage3_student.driver import train_student
+    root, lab = box_world
+    cfg = load_config(None, TINY3)
+    sec = cfg.stage3
+    L = LabelSet.load(lab / "labels_train.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    work = tmp_path / "two"
+    work.mkdir()
+    launch(2, {"kind": "stage3", "root": str(root), "work": str(work), "labels": str(lab / "labels_train.h5"),
+               "overrides": TINY3, "synthetic": False})
+    ddp = _jsonl(work / "metrics.jsonl")[0]
+    assert ddp["processes"] == 2
+    torch.set_num_threads(1)
+    ref, ref_state = _reference_per_shard_epoch(sec, L, imgs, 2)
+    for k in ref:
+        assert ddp[k] == pytest.approx(ref[k], rel=1e-4, abs=1e-7), (k, ddp[k], ref[k])
+    state = torch.load(work / "checkpoint.pt", map_location="cpu", weights_only=True)["model"]
+    for k, v in ref_state.items():
+        if v.is_floating_point() and "running" not in k:      # running BN stats: DDP keeps rank 0's
+            torch.testing.assert_close(state[k], v, rtol=1e-3, atol=1e-5, msg=lambda s: f"{k}: {s}")
+    one = train_student(sec, L, imgs, tmp_path / "one", seed=cfg.run.seed).history[0]
+    gaps = {k: abs(one[k] - ddp[k]) / abs(one[k]) for k in ("loss", "mask", "nocs", "unc")}
+    print(f"stage3: 2 ranks vs 1 process, relative epoch-loss gaps (BatchNorm per rank, PnP per rank): {gaps}")
+    assert gaps["loss"] < 0.10 and gaps["mask"] < 0.10 and gaps["nocs"] < 0.10, gaps
+
+
+# ----------------------------------------------------------------------------------------------------
+# stage 2: frame shards
+# ----------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def shape_model(world, tmp_path_factory) -> Path:
+    """An untrained tiny stage-1 model (labels render whatever it is)."""
+    from stage1_shape.checkpoint import save_shape_model
+    from stage1_shape.driver import build_model
+    sec = load_config(None, TINY1).stage1
+    d = tmp_path_factory.mktemp("s1")
+    save_shape_model(d / "model.pt", build_model(sec, 0), {"crop_size": sec.crop_size, "box_enlarge": sec.box_enlarge})
+    return d
+
+
+def _stage2(world, s1, work, shard=D.Shard()):
+    from stage2_labels import driver as S2
+    cfg = load_config(None, TINY2)
+    work.mkdir(exist_ok=True)
+    return S2.run(StageContext(cfg=cfg, section=cfg.stage2, data=DataSource(world, world / "detections", "t", False),
+                               inputs={"stage1_shape": s1}, work_dir=work, key="t", device="cpu", progress=False,
+                               shard=shard))
+
+
+def assert_same_label_file(a: Path, b: Path) -> None:
+    import h5py
+    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
+        assert set(fa.keys()) == set(fb.keys())
+        for k in fa.keys():
+            x, y = fa[k][...], fb[k][...]
+            assert x.dtype == y.dtype and x.shape == y.shape, k
+            assert np.array_equal(x, y), f"{a.name}: dataset {k} differs"
+        ax, ay = dict(fa.attrs), dict(fb.attrs)
+        assert ax.keys() == ay.keys()
+        for k in ax:
+            assert np.array_equal(np.asarray(ax[k]), np.asarray(ay[k])), f"attribute {k} differs"
+
+
+def test_stage2_shards_merge_to_the_unsharded_file(world, shape_model, tmp_path):
+    from stage2_labels.render_labels import shard_files
+    _stage2(world, shape_model, tmp_path / "one")
+    # independent --shard parts into one folder, then a run without shard merges them
+    ind = tmp_path / "ind"
+    m0 = _stage2(world, shape_model, ind, D.Shard(0, 3, False))
+    assert m0["shard"] == "0/3" and not (ind / "labels_train.h5").exists()
+    assert [p.name for p in shard_files(ind / "labels_train.h5")] == ["labels_train.h5.shard-0-of-3"]
+    _stage2(world, shape_model, ind, D.Shard(2, 3, False))
+    m = _stage2(world, shape_model, ind)            # merges parts 0 and 2, renders part 1's batches itself
+    n = m["splits"]["train"]["instances"]
+    B = load_config(None, TINY2).stage2.batch_instances
+    lo, hi = D.shard_range(-(-n // B), 1, 3)        # the batches of part 1
+    assert m["splits"]["train"]["merged_parts"] == 2
+    assert m["splits"]["train"]["rendered_after_merge"] == max(0, min(hi * B, n) - lo * B)
+    assert not shard_files(ind / "labels_train.h5")
+    # torchrun ranks
+    grp = tmp_path / "grp"
+    grp.mkdir()
+    launch(2, {"kind": "stage2", "root": str(world), "work": str(grp), "overrides": TINY2, "synthetic": False,
+               "inputs": {"stage1_shape": str(shape_model)}})
+    for split in ("train", "val"):
+        assert_same_label_file(tmp_path / "one" / f"labels_{split}.h5", ind / f"labels_{split}.h5")
+        assert_same_label_file(tmp_path / "one" / f"labels_{split}.h5", grp / f"labels_{split}.h5")
+        assert not shard_files(grp / f"labels_{split}.h5")
+
+
+def test_pipeline_shards_keep_the_key_and_publish_once(world, tmp_path):
+    """run_pipeline with independent shards publishes nothing; the merging run publishes the same artifact
+    (same key) as an unsharded run. (Lidar labels: no stage 1 needed.)"""
+    from neurocs.pipeline import run_pipeline
+    base = [f"run.runs_dir={tmp_path / 'runs'}", f"dataset.root={world.parent}", "synth.frames=4",
+            "stage2.label_source=lidar", *TINY2]
+    cfg_a = load_config(None, base + ["run.name=a"])
+    cfg_b = load_config(None, base + ["run.name=b"])
+    ra = run_pipeline(cfg_a, "2", log=lambda s: None)
+    rb0 = run_pipeline(cfg_b, "2", shard=D.Shard(0, 2, False), log=lambda s: None)
+    assert rb0[0].ran and not (tmp_path / "runs/b/stage2_labels" / rb0[0].key).exists()
+    run_pipeline(cfg_b, "2", shard=D.Shard(1, 2, False), log=lambda s: None)
+    rb = run_pipeline(cfg_b, "2", log=lambda s: None)
+    assert ra[0].key == rb0[0].key == rb[0].key
+    for split in ("train", "val"):
+        assert_same_label_file(ra[0].path / f"labels_{split}.h5", rb[0].path / f"labels_{split}.h5")
+    with pytest.raises(Exception, match="torchrun"):
+        run_pipeline(load_config(None, base + ["run.name=c"]), "1", shard=D.Shard(0, 2, False), log=lambda s: None)
+
+
+# ----------------------------------------------------------------------------------------------------
+# stage 4: frame shards
+# ----------------------------------------------------------------------------------------------------
+def test_stage4_two_ranks_write_the_same_results(world, tmp_path):
+    from stage3_student.model import Student
+    from stage4_localize import driver as S4
+    torch.manual_seed(0)
+    art = tmp_path / "student"
+    art.mkdir()
+    torch.save(Student(backbone="resnet18", crop_size=32, bf16=False).checkpoint(), art / "model.pt")
+    cfg = load_config(None, TINY4)
+    one = tmp_path / "one"
+    one.mkdir()
+    S4.run(StageContext(cfg=cfg, section=cfg.stage4, data=DataSource(world, world / "detections", "t", True),
+                        inputs={"stage3_student": art}, work_dir=one, key="t", device="cpu", progress=False))
+    two = tmp_path / "two"
+    two.mkdir()
+    launch(2, {"kind": "stage4", "root": str(world), "work": str(two), "overrides": TINY4,
+               "inputs": {"stage3_student": str(art)}})
+    files = sorted(p.relative_to(one) for p in one.rglob("*.txt"))
+    assert files and files == sorted(p.relative_to(two) for p in two.rglob("*.txt"))
+    for f in files:
+        assert (one / f).read_bytes() == (two / f).read_bytes(), f
+    assert json.loads((one / "eval.json").read_text()) == json.loads((two / "eval.json").read_text())
+    assert sorted(p.name for p in (one / "pictures").iterdir()) == sorted(p.name for p in (two / "pictures").iterdir())
+
+
+if __name__ == "__main__":
+    _worker(json.loads(sys.argv[1]))
