@@ -24,12 +24,14 @@ stage1:
   steps: 800                # x 16 instances x 128 rays x 32 samples: ~2-3 min on 2 idle cores
 
 stage2:
-  splits: [train, val]
+  splits: [train]           # add val for analysis (quality on val, student val metrics against labels)
 
 stage3:
   backbone: resnet18        # paper: resnet50 (configs/kitti.yaml)
   crop_size: 64
-  epochs: 12
+  epochs: 24
+  lr: 0.002
+  val_every: 8
   bf16: false               # bf16 autocast training measured slower than float32 on this CPU (see README)
 
 stage4:

@@ -8,7 +8,7 @@ from typing import Literal
 @dataclass(frozen=True)
 class Stage2Config:
     label_source: Literal["nerf", "lidar", "completion"] = "nerf"  # nerf = render the stage-1 model; lidar / completion = raw NOCS without the shape model (the paper's "w/o NeRF" rows)
-    splits: tuple[str, ...] = ("train", "val")  # splits to label: "train" (for stage 3) and, for analysis, "val"
+    splits: tuple[str, ...] = ("train",)  # splits to label: "train" (for stage 3); add "val" for analysis (quality table, student val metrics vs labels)
     map_size: int = 64  # label maps are rendered at map_size x map_size over the crop window (stretched, like the student crops)
     box_enlarge: float = 1.1  # crop window = the 2D box enlarged by this factor
     n_samples: int = 64  # samples per ray when rendering labels

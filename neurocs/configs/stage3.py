@@ -10,9 +10,9 @@ class Stage3Config:
     backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet18"  # ResNet backbone (paper: resnet50)
     pretrained: str = field(default="", metadata={"path": True})  # local ImageNet weights (.pth) for the backbone; "" = random init; never downloaded
     crop_size: int = 64  # object crops are resized to crop_size x crop_size
-    epochs: int = 12  # training epochs over the train split instances
+    epochs: int = 24  # training epochs over the train split instances
     batch_size: int = 32  # crops per step
-    lr: float = 0.001  # AdamW learning rate
+    lr: float = 0.002  # AdamW peak learning rate (warm-up, then cosine decay)
     weight_decay: float = 0.0001  # AdamW weight decay
     jitter_pos: float = 0.08  # random shift of the GT box (fraction of its size) while training
     jitter_scale: float = 0.1  # random log-scale jitter of the GT box while training
@@ -26,7 +26,7 @@ class Stage3Config:
     score_head: bool = True  # train the IoU score head (PnP inside the training loop)
     w_score: float = 1.0  # weight of the IoU score L2
     size_noise: float = 0.05  # relative size perturbation (like a detector's) for the PnP in training
-    bf16: bool = True  # bf16 autocast on CPU / CUDA where supported
+    bf16: bool = False  # bf16 autocast (measured slower than float32 for the full training step on our CPU; try it on GPUs)
     num_workers: int = 0  # data-loader worker processes (0 = in the main process, with a prefetch thread)
     prefetch: int = 2  # batches built ahead by the prefetch thread when num_workers = 0 (0 = synchronous)
     decoder_channels: int = 64  # channels of the top-down decoder (and of the features fed to the score head)
@@ -37,4 +37,4 @@ class Stage3Config:
     pnp_iter: int = 10  # LM iterations of the PnP in training
     pnp_huber_delta: float = 0.01  # Huber threshold of the PnP in training (normalized units; weights have mean 1)
     val_tta: bool = True  # flip test-time augmentation in the validation metrics
-    val_every: int = 1  # validate every this many epochs (and after the last one)
+    val_every: int = 8  # validate every this many epochs (and after the last one)
