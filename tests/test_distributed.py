@@ -403,6 +403,28 @@ def test_pipeline_shards_keep_the_key_and_publish_once(world, tmp_path):
         run_pipeline(load_config(None, base + ["run.name=c"]), "1", shard=D.Shard(0, 2, False), log=lambda s: None)
 
 
+def test_cli_nproc_launches_torchrun_and_publishes_the_same_artifact(world, tmp_path):
+    """`neurocs-pipeline run --stages 2 --nproc 2` spawns torchrun; rank 0 publishes under the key of an
+    unsharded run (the key does not depend on the number of processes) the same label files."""
+    from neurocs.pipeline import run_pipeline
+    base = [f"run.runs_dir={tmp_path / 'runs'}", f"dataset.root={world.parent}", "synth.frames=4",
+            "stage2.label_source=lidar", "run.num_threads=1", *TINY2]
+    ra = run_pipeline(load_config(None, base + ["run.name=a"]), "2", log=lambda s: None)
+    args = [sys.executable, "-m", "neurocs.cli"]
+    for ov in base + ["run.name=b"]:
+        args += ["--set", ov]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(args + ["run", "--stages", "2", "--nproc", "2"], env=env, capture_output=True, text=True,
+                       timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "torchrun" in r.stderr and "on 2 processes" in r.stderr
+    pub = tmp_path / "runs" / "b" / "stage2_labels" / ra[0].key
+    man = json.loads((pub / "manifest.json").read_text())
+    assert man["processes"] == 2 and man["key"] == ra[0].key
+    for split in ("train", "val"):
+        assert_same_label_file(ra[0].path / f"labels_{split}.h5", pub / f"labels_{split}.h5")
+
+
 # ----------------------------------------------------------------------------------------------------
 # stage 4: frame shards
 # ----------------------------------------------------------------------------------------------------
