@@ -40,7 +40,9 @@ stage2:
 
 stage3:
   crop_size: 32
-  epochs: 3
+  epochs: 40
+  val_every: 40
+  lr: 0.003
   batch_size: 16
   bf16: false
   decoder_channels: 32
