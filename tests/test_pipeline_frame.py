@@ -53,7 +53,7 @@ def test_run_skip_fresh_and_rerun_downstream(setup):
     recs = run_pipeline(cfg, "all", stages=_stages(calls), data=data, log=lambda s: None)
     assert calls == ["stage1_shape", "stage2_labels", "stage3_student", "stage4_localize"]
     out4 = (recs[-1].path / "out.txt").read_text()
-    assert out4.startswith("stage1_shape:;stage2_labels:;stage3_student:12;")
+    assert out4.startswith(f"stage1_shape:;stage2_labels:;stage3_student:{cfg.stage3.epochs};")
     man = json.loads((recs[-1].path / "manifest.json").read_text())
     assert man["inputs"] == {"stage3_student": recs[2].key} and "seconds" in man and man["size_bytes"] > 0
     assert (recs[0].path / "config.yaml").exists()

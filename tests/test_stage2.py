@@ -343,7 +343,8 @@ def test_quality_of_exact_labels_on_the_world(world, tmp_path):
 
 # ------------------------------------------------------------------------------------- driver
 def test_driver_run_writes_labels_and_quality(world, stage1_dir, tmp_path):
-    cfg = load_config(None, ["stage2.map_size=8", "stage2.n_samples=8", "stage2.batch_instances=4", "stage2.panels=2"])
+    cfg = load_config(None, ["stage2.map_size=8", "stage2.n_samples=8", "stage2.batch_instances=4", "stage2.panels=2",
+                           "stage2.splits=[train, val]"])
     data = DataSource(root=world, detections=world / "detections", identity="testworld", synthetic=True)
     ctx = StageContext(cfg=cfg, section=cfg.stage2, data=data, inputs={"stage1_shape": stage1_dir},
                        work_dir=tmp_path / "work", key="k2", device="cpu", progress=False)
