@@ -6,7 +6,8 @@ PY=${PYTHON:-python3}
 VENV=.venv
 
 # open3d needs libusb-1.0 at import time.
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; then
+# (ctypes asks the dynamic linker's cache; a `ldconfig -p | grep -q` pipeline fails under pipefail on SIGPIPE)
+if ! "$PY" -c "import ctypes.util, sys; sys.exit(0 if ctypes.util.find_library('usb-1.0') else 1)"; then
   if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
     echo "[setup] installing libusb-1.0-0 (needed by open3d) with apt-get"
     (apt-get update -qq || true) && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
