@@ -32,7 +32,7 @@ stage3:
   epochs: 24
   lr: 0.002
   val_every: 8
-  bf16: false               # bf16 autocast training measured slower than float32 on this CPU (see README)
+  bf16: false               # bf16 trains 1.4-1.7x faster here (bench_stage3); the measured default run is float32
 
 stage4:
   nocs_source: student
