@@ -415,16 +415,21 @@ def read_kins_masks(path, image_id: int, labels: Labels, image_shape, min_iou: f
 
 
 def write_kins_json(path, frames: list[dict]) -> None:
-    """frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer)]}."""
+    """frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer)]};
+    visible / amodal are bool masks [H, W] or already RLE-encoded dicts (:func:`rle_encode`)."""
+    def rle(m):
+        return m if isinstance(m, dict) else rle_encode(m)
+
     images, anns = [], []
     aid = 1
     for f in frames:
         images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
         for row, bbox, vis, amo, layer in f["masks"]:
             x1, y1, x2, y2 = [float(v) for v in bbox]
+            vis, amo = rle(vis), rle(amo)
             anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": 1, "label_row": int(row),
-                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": rle_encode(vis), "a_segm": rle_encode(amo),
-                         "area": int(np.asarray(vis).sum()), "layer_order": int(layer), "iscrowd": 0})
+                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": vis, "a_segm": amo,
+                         "area": int(sum(vis["counts"][1::2])), "layer_order": int(layer), "iscrowd": 0})
             aid += 1
     data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
     atomic_write_text(path, json.dumps(data, separators=(",", ":")))

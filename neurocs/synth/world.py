@@ -211,24 +211,6 @@ def _worker(args):
     return make_frame(cfg, index, Path(root))
 
 
-def write_kins_rle_json(path: Path, frames: list[dict]) -> None:
-    """Same schema as :func:`neurocs.kitti.write_kins_json`, from masks already RLE-encoded in the
-    workers (the masks of a whole world do not fit in memory at once)."""
-    images, anns = [], []
-    aid = 1
-    for f in frames:
-        images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
-        for row, bbox, vis, amo, layer in f["masks"]:
-            x1, y1, x2, y2 = [float(v) for v in bbox]
-            area = int(sum(vis["counts"][1::2]))
-            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": 1, "label_row": int(row),
-                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": vis, "a_segm": amo,
-                         "area": area, "layer_order": int(layer), "iscrowd": 0})
-            aid += 1
-    data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
-    K.atomic_write_text(path, json.dumps(data, separators=(",", ":")))
-
-
 def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> None:
     """Write the whole world into out_dir (built in ``out_dir.parent/.<name>.partial``, renamed when
     complete; ``world.json`` is written last). An existing out_dir is replaced."""
@@ -260,7 +242,7 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
     train, val = split_ids(cfg)
     K.write_split(part / "ImageSets" / "train.txt", train)
     K.write_split(part / "ImageSets" / "val.txt", val)
-    write_kins_rle_json(part / "training" / "kins" / "instances.json", [
+    K.write_kins_json(part / "training" / "kins" / "instances.json", [
         {"image_id": int(r.frame_id), "file_name": f"{r.frame_id}.png", "height": IMAGE_H, "width": IMAGE_W,
          "masks": r.kins} for r in results])
     simulate_detections(cfg, part)
