@@ -1,8 +1,8 @@
 """The paper's ablations on the synthetic world, side by side (``neurocs-pipeline ablate``).
 
-Every row is the default pipeline with a few config overrides; all rows share one run name, so stages
-whose config (and inputs) did not change are reused from the cache (e.g. the "no score head" row reuses
-stages 1–3 of the default). Each row reports Car AP40 3D Moderate on the val split for PnP only and with
+Every row is the configured pipeline with a few config overrides; all rows share the config's run (and
+its cache), so stages whose config and inputs did not change are reused — the reference row M is the
+main run itself, and e.g. the "no score head" row reuses its stages 1–2. Each row reports Car AP40 3D Moderate on the val split for PnP only and with
 scale fusion, and states whether the paper's direction holds here.
 """
 from __future__ import annotations
@@ -66,7 +66,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
     out: dict = {}
     for row in chosen:
         t0 = time.time()
-        cfg = load_config(config_path, list(base_overrides) + ["run.name=ablate"] + list(row.overrides))
+        cfg = load_config(config_path, list(base_overrides) + list(row.overrides))
         log(f"[ablate] {row.name}: {row.title} ({' '.join(row.overrides) or 'defaults'})")
         recs = run_pipeline(cfg, "all")
         s4 = [r for r in recs if r.name == "stage4_localize"][0]
