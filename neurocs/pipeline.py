@@ -209,6 +209,20 @@ def peak_rss_bytes() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
+def resolve_inputs(spec: StageSpec, cfg: PipelineConfig, stages: dict[str, StageSpec], keys: dict[str, str],
+                   store: ArtifactStore) -> dict[str, Path]:
+    """Published artifact folders of a stage's inputs; a missing one is an error naming the stage to run."""
+    inputs: dict[str, Path] = {}
+    for up in spec.inputs(cfg):
+        up_ref = store.ref(up, keys[up])
+        if not up_ref.is_complete():
+            num = stages[up].number
+            raise PipelineError(f"{spec.name} needs {up} (key {up_ref.key}), which is missing or stale: "
+                                f"run `neurocs-pipeline run --stages {num}` first (or --stages {num}-{spec.number})")
+        inputs[up] = up_ref.path
+    return inputs
+
+
 def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = False,
                  stages: dict[str, StageSpec] | None = None, data: DataSource | None = None,
                  log: Callable[[str], None] | None = None, shard: Shard | None = None) -> list[StageRunRecord]:
@@ -238,14 +252,7 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
             log(f"[{name}] fresh ({ref.key}), skipped")
             records.append(StageRunRecord(name, ref.key, False, metrics=ref.manifest().get("metrics", {}), path=ref.path))
             continue
-        inputs: dict[str, Path] = {}
-        for up in spec.inputs(cfg):
-            up_ref = store.ref(up, keys[up])
-            if not up_ref.is_complete():
-                num = stages[up].number
-                raise PipelineError(f"{name} needs {up} (key {up_ref.key}), which is missing or stale: "
-                                    f"run `neurocs-pipeline run --stages {num}` first (or --stages {num}-{spec.number})")
-            inputs[up] = up_ref.path
+        inputs = resolve_inputs(spec, cfg, stages, keys, store)
         work = store.begin(ref, force=force)
         log(f"[{name}] running ({ref.key}) on {device}")
         t0 = time.time()
@@ -357,14 +364,7 @@ def _plan_stage(cfg: PipelineConfig, spec: StageSpec, stages: dict[str, StageSpe
     if not shard.group and spec.scale != "shard":
         raise PipelineError(f"{spec.name} cannot run as independent --shard parts (only stages whose frames are "
                             "sharded can); run it under torchrun: neurocs-pipeline run --nproc N (or --print-command)")
-    inputs: dict[str, str] = {}
-    for up in spec.inputs(cfg):
-        up_ref = store.ref(up, keys[up])
-        if not up_ref.is_complete():
-            num = stages[up].number
-            raise PipelineError(f"{spec.name} needs {up} (key {up_ref.key}), which is missing or stale: "
-                                f"run `neurocs-pipeline run --stages {num}` first (or --stages {num}-{spec.number})")
-        inputs[up] = str(up_ref.path)
+    inputs = {k: str(v) for k, v in resolve_inputs(spec, cfg, stages, keys, store).items()}
     if shard.group:
         work = store.begin(ref, force=force)
     else:                       # independent shards share the partial folder: never delete it here
