@@ -55,8 +55,11 @@ def _ap(eval_json: dict, split: str, variant: str) -> float | None:
 
 
 def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[str] | None = None,
-                 log: Callable[[str], None] = print) -> dict:
-    """Run the rows (all by default) and return {row: {"pnp": ap, "pnp_fusion": ap, ...}}."""
+                 log: Callable[[str], None] = print, on_row: Callable[[dict], None] | None = None) -> dict:
+    """Run the rows (all by default) and return {row: {"pnp": ap, "pnp_fusion": ap, ...}}.
+
+    on_row(results so far) is called after every row (the CLI writes the table then, so a killed
+    ablation keeps its finished rows; their stages are cached, so a re-run only runs the rest)."""
     from neurocs.pipeline import run_pipeline
 
     chosen = [r for r in ROWS if rows is None or r.name in rows]
@@ -78,6 +81,8 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
             "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
         }
+        if on_row is not None:
+            on_row(dict(out))
     return out
 
 

@@ -229,10 +229,10 @@ def ablate(obj: _Ctx, rows, out_file, overrides):
     from neurocs.pipeline import PipelineError
     try:
         res = A.run_ablation(obj.config_path, obj.overrides + list(overrides),
-                             rows.split(",") if rows else None, log=lambda s: click.echo(s, err=True))
+                             rows.split(",") if rows else None, log=lambda s: click.echo(s, err=True),
+                             on_row=lambda r: A.write_results(r, Path(out_file)))
     except (PipelineError, ValueError, ConfigError) as e:
         raise click.ClickException(str(e)) from None
-    A.write_results(res, Path(out_file))
     click.echo(A.format_markdown(res))
 
 

@@ -1,5 +1,5 @@
 """End to end on the tiny config: `neurocs-pipeline run --stages all`, the cache, the report, faults
-(SIGKILL during stages 1 and 2, then re-run), and — marked `quality` — defensible quality floors."""
+(SIGKILL during each of the four stages, then re-run), and — marked `quality` — defensible quality floors."""
 from __future__ import annotations
 
 import json
@@ -141,6 +141,71 @@ def test_sigkill_during_stages_1_and_2_then_rerun_equals_uninterrupted(tiny_run)
             h5py.File(_artifact(tmp, "stage2_labels") / "labels_train.h5") as fb:
         for k in ("nocs", "occupancy", "mask", "rgb", "window", "box"):
             assert np.array_equal(fa[k][...], fb[k][...]), f"labels_train.h5/{k} differs after kill + re-run"
+
+
+def _same_tree_files(a: Path, b: Path, names: list[str]) -> None:
+    for n in names:
+        assert (a / n).read_bytes() == (b / n).read_bytes(), f"{n} differs after kill + re-run"
+
+
+def test_sigkill_during_stages_3_and_4_then_rerun_equals_uninterrupted(tiny_run):
+    """Stages 3 and 4 killed mid-run: nothing is published, the re-run (stage 3 resuming from its epoch
+    checkpoint) gives the uninterrupted run's model bit for bit and the same result files and AP."""
+    import shutil
+    tmp, _ = tiny_run
+    runs = "killed34"
+    stage_dir = tmp / runs / "tiny"
+    for stage in ("stage1_shape", "stage2_labels"):      # the same keys: reuse the uninterrupted artifacts
+        src = _artifact(tmp, stage)
+        shutil.copytree(src, stage_dir / stage / src.name)
+    # stage 3: kill once an epoch checkpoint exists (epoch >= 1 of 40)
+    _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "3"],
+               lambda: any(stage_dir.glob("stage3_student/.*.partial/checkpoint.pt")))
+    assert not any((p / "manifest.json").exists() for p in (stage_dir / "stage3_student").iterdir())
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "4"])
+    assert r.exit_code != 0 and "--stages 3" in r.output
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "3"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    m3 = json.loads((_artifact(tmp, "stage3_student", runs) / "manifest.json").read_text())["metrics"]
+    assert m3["resumed_from_epoch"] is not None and m3["resumed_from_epoch"] >= 1
+    a = torch.load(_artifact(tmp, "stage3_student", runs) / "model.pt", weights_only=True)["state_dict"]
+    b = torch.load(_artifact(tmp, "stage3_student") / "model.pt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys()
+    worst = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
+    assert worst == 0.0, f"resumed student differs from the uninterrupted one by {worst}"
+    # stage 4: kill as soon as its partial folder exists (it has not finished writing then)
+    _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "4"],
+               lambda: any(stage_dir.glob("stage4_localize/.*.partial")))
+    assert not any((p / "manifest.json").exists() for p in (stage_dir / "stage4_localize").iterdir())
+    r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "4"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    a4, b4 = _artifact(tmp, "stage4_localize", runs), _artifact(tmp, "stage4_localize")
+    files = sorted(str(p.relative_to(b4)) for p in (b4 / "results").rglob("*.txt"))
+    assert files and files == sorted(str(p.relative_to(a4)) for p in (a4 / "results").rglob("*.txt"))
+    _same_tree_files(a4, b4, files + ["eval.json"])
+
+
+def test_ablate_reuses_the_run_and_writes_the_table_row_by_row(tiny_run):
+    """`ablate --rows M,noscore`: row M is the cached main run (its stage-4 key, its AP), the no-score row
+    retrains stage 3 only; the JSON/markdown hold each row's AP as read from that row's eval.json."""
+    tmp, _ = tiny_run
+    out = tmp / "abl"
+    r = CliRunner().invoke(main, _args(tmp) + ["ablate", "--rows", "M,noscore", "--out", str(out)],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.with_suffix(".json").read_text())
+    assert list(res) == ["M", "noscore"]
+    main4 = _artifact(tmp, "stage4_localize")
+    assert res["M"]["stage4_key"] == main4.name
+    ev = json.loads((main4 / "eval.json").read_text())["val"]
+    assert res["M"]["pnp_fusion"] == ev["pnp_fusion"]["AP40"]["3d"]["moderate"]
+    assert res["M"]["base"] == ev["base"]["AP40"]["3d"]["moderate"]
+    other = tmp / "runs" / "tiny" / "stage4_localize" / res["noscore"]["stage4_key"]
+    assert other != main4 and (other / "manifest.json").exists()
+    ev2 = json.loads((other / "eval.json").read_text())["val"]
+    assert res["noscore"]["pnp"] == ev2["pnp"]["AP40"]["3d"]["moderate"]
+    md = out.with_suffix(".md").read_text()
+    assert "| M | NeurOCS-M (masks) |" in md and "| noscore |" in md and "paper: worse than M" in md
 
 
 @pytest.mark.quality
