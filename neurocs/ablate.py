@@ -54,43 +54,71 @@ def _ap(eval_json: dict, split: str, variant: str) -> float | None:
         return None
 
 
+def _replicate_name(seed: int) -> str:
+    return f"M@seed{seed}"
+
+
 def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[str] | None = None,
-                 log: Callable[[str], None] = print, on_row: Callable[[dict], None] | None = None) -> dict:
+                 log: Callable[[str], None] = print, on_row: Callable[[dict], None] | None = None,
+                 ref_seeds: list[int] | tuple[int, ...] = ()) -> dict:
     """Run the rows (all by default) and return {row: {"pnp": ap, "pnp_fusion": ap, ...}}.
 
-    on_row(results so far) is called after every row (the CLI writes the table then, so a killed
-    ablation keeps its finished rows; their stages are cached, so a re-run only runs the rest)."""
+    ref_seeds: the reference row M is run again with each of these ``run.seed`` values (every stage
+    retrained, stage 1 included) as rows "M@seed<s>"; their spread is the run-to-run noise the verdicts
+    compare each difference with. on_row(results so far) is called after every row (the CLI writes the
+    table then, so a killed ablation keeps its finished rows; their stages are cached, so a re-run only
+    runs the rest)."""
     from neurocs.pipeline import run_pipeline
 
     chosen = [r for r in ROWS if rows is None or r.name in rows]
     unknown = set(rows or []) - {r.name for r in ROWS}
     if unknown:
         raise ValueError(f"unknown ablation rows {sorted(unknown)} (rows: {[r.name for r in ROWS]})")
+    ref = next(r for r in ROWS if r.name == "M")
+    jobs = [(row.name, row, ()) for row in chosen]
+    jobs += [(_replicate_name(int(sd)), ref, (f"run.seed={int(sd)}",)) for sd in ref_seeds]
     out: dict = {}
-    for row in chosen:
+    for name, row, extra in jobs:
         t0 = time.time()
-        cfg = load_config(config_path, list(base_overrides) + list(row.overrides))
-        log(f"[ablate] {row.name}: {row.title} ({' '.join(row.overrides) or 'defaults'})")
+        cfg = load_config(config_path, list(base_overrides) + list(row.overrides) + list(extra))
+        log(f"[ablate] {name}: {row.title} ({' '.join(row.overrides + extra) or 'defaults'})")
         recs = run_pipeline(cfg, "all")
         s4 = [r for r in recs if r.name == "stage4_localize"][0]
         ev = json.loads((s4.path / "eval.json").read_text())
         split = cfg.stage4.splits[0]
-        out[row.name] = {
-            "title": row.title, "overrides": list(row.overrides),
+        out[name] = {
+            "title": row.title if not extra else f"{row.title}, run.seed={cfg.run.seed}",
+            "overrides": list(row.overrides + extra), "seed": cfg.run.seed,
             "pnp": _ap(ev, split, row.variant), "pnp_fusion": _ap(ev, split, row.variant + "_fusion"),
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
             "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
         }
+        if extra:
+            out[name]["replicate_of"] = row.name
         if on_row is not None:
             on_row(dict(out))
     return out
 
 
+def seed_spread(results: dict, ref: str = "M", field: str = "pnp_fusion") -> tuple[float, int] | None:
+    """(max − min, number of runs) of the reference row's AP over its seed replicates; None without any."""
+    vals = [r[field] for n, r in results.items()
+            if (n == ref or r.get("replicate_of") == ref) and r.get(field) is not None]
+    if len(vals) < 2 or ref not in results:
+        return None
+    return max(vals) - min(vals), len(vals)
+
+
 def verdicts(results: dict) -> dict[str, str]:
-    """Whether each row's paper direction holds here (on PnP + fusion, AP40 3D Moderate)."""
+    """Whether each row's paper direction holds here (on PnP + fusion, AP40 3D Moderate). With seed
+    replicates of the reference row, a difference no larger than their spread is called within noise."""
     by = {r.name: r for r in ROWS}
+    spread = seed_spread(results)
     out = {}
     for name, res in results.items():
+        if res.get("replicate_of"):
+            out[name] = f"seed replicate of {res['replicate_of']}"
+            continue
         row = by[name]
         ref = results.get(row.compare_to)
         if not row.compare_to or ref is None or res["pnp_fusion"] is None or ref["pnp_fusion"] is None:
@@ -98,7 +126,10 @@ def verdicts(results: dict) -> dict[str, str]:
             continue
         a, b = res["pnp_fusion"], ref["pnp_fusion"]
         holds = a >= b if row.claim == "at least as good as" else a < b
-        out[name] = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f})"
+        text = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f})"
+        if spread is not None and row.compare_to == "M" and abs(a - b) <= spread[0]:
+            text += f", within the seed spread of M ({spread[0]:.2f})"
+        out[name] = text
     return out
 
 
@@ -113,6 +144,11 @@ def format_markdown(results: dict) -> str:
     if any_row:
         lines.append(f"\nBase detector: {f(any_row['base'])}; oracle-NOCS PnP + fusion (bound): "
                      f"{f(any_row['oracle_pnp_fusion'])} (AP40 3D Moderate, same val split).")
+    spread = seed_spread(results)
+    if spread is not None:
+        sp_pnp = seed_spread(results, field="pnp")
+        lines.append(f"Seed spread (max − min) of row M over {spread[1]} seeds: PnP + fusion {spread[0]:.2f}, "
+                     f"PnP only {sp_pnp[0]:.2f} AP; a difference to M no larger than that is noise here.")
     return "\n".join(lines)
 
 

@@ -221,16 +221,24 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, overrides):
 @click.option("--rows", default=None, help="comma-separated row names (default: all; see neurocs/ablate.py)")
 @click.option("--out", "out_file", default="runs/ablation", show_default=True, type=click.Path(dir_okay=False),
               help="write <out>.md and <out>.json")
+@click.option("--ref-seeds", default="", help="also run row M with these run.seed values (comma-separated, "
+              "e.g. 1,2): their spread tells which differences are noise")
 @_set_option
 @click.pass_obj
-def ablate(obj: _Ctx, rows, out_file, overrides):
+def ablate(obj: _Ctx, rows, out_file, ref_seeds, overrides):
     """The paper's ablations on the synthetic world, side by side (AP40 3D Moderate, PnP / + fusion)."""
     from neurocs import ablate as A
     from neurocs.pipeline import PipelineError
     try:
+        seeds = [int(x) for x in ref_seeds.split(",") if x.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers, got {ref_seeds!r}",
+                                 param_hint="--ref-seeds") from None
+    try:
         res = A.run_ablation(obj.config_path, obj.overrides + list(overrides),
                              rows.split(",") if rows else None, log=lambda s: click.echo(s, err=True),
-                             on_row=lambda r: A.write_results(r, Path(out_file)))
+                             on_row=lambda r: A.write_results(r, Path(out_file)),
+                             ref_seeds=seeds)
     except (PipelineError, ValueError, ConfigError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(A.format_markdown(res))

@@ -190,6 +190,8 @@ def test_ablate_reuses_the_run_and_writes_the_table_row_by_row(tiny_run):
     retrains stage 3 only; the JSON/markdown hold each row's AP as read from that row's eval.json."""
     tmp, _ = tiny_run
     out = tmp / "abl"
+    bad = CliRunner().invoke(main, _args(tmp) + ["ablate", "--rows", "M", "--ref-seeds", "1,x", "--out", str(out)])
+    assert bad.exit_code == 2 and "--ref-seeds" in bad.output and "'1,x'" in bad.output
     r = CliRunner().invoke(main, _args(tmp) + ["ablate", "--rows", "M,noscore", "--out", str(out)],
                            catch_exceptions=False)
     assert r.exit_code == 0, r.output

@@ -51,3 +51,20 @@ def test_ablation_verdicts():
     assert "| noKL | k | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
     with pytest.raises(ValueError, match="unknown ablation rows"):
         A.run_ablation(None, [], ["nope"])
+
+
+def test_ablation_seed_spread_marks_differences_within_noise():
+    row = lambda pf, **kw: {"title": "t", "pnp": pf - 2, "pnp_fusion": pf, "base": 5.0,  # noqa: E731
+                            "oracle_pnp_fusion": 30.0, **kw}
+    res = {"M": row(10.0), "noKL": row(9.5), "B0": row(7.0),
+           "M@seed1": row(11.0, replicate_of="M"), "M@seed2": row(10.4, replicate_of="M")}
+    assert A.seed_spread(res) == (pytest.approx(1.0), 3)
+    v = A.verdicts(res)
+    assert v["M@seed1"] == "seed replicate of M"
+    assert "→ holds (9.50 vs 10.00), within the seed spread of M (1.00)" in v["noKL"]
+    assert "→ holds (7.00 vs 10.00)" in v["B0"] and "within" not in v["B0"]
+    md = A.format_markdown(res)
+    assert "Seed spread (max − min) of row M over 3 seeds: PnP + fusion 1.00, PnP only 1.00 AP" in md
+    # without replicates there is no spread and no noise wording
+    assert A.seed_spread({"M": row(10.0)}) is None
+    assert "within" not in A.verdicts({"M": row(10.0), "noKL": row(9.9)})["noKL"]
