@@ -54,6 +54,27 @@ def _ap(eval_json: dict, split: str, variant: str) -> float | None:
         return None
 
 
+def _manifest_metrics(recs, stage: str) -> dict:
+    rec = next((r for r in recs if r.name == stage), None)
+    if rec is None or rec.path is None or not (rec.path / "manifest.json").exists():
+        return {}
+    return json.loads((rec.path / "manifest.json").read_text()).get("metrics", {})
+
+
+def _label_and_student_quality(recs, train_split: str) -> dict:
+    """The row's stage-2 labels (median NOCS error × size against the exact NOCS, share of mask pixels
+    labelled; train split) and its student's median NOCS error on val — what the AP differences come from."""
+    q: dict = {"labels_cm": None, "labels_coverage": None, "student_cm": None}
+    lab = _manifest_metrics(recs, "stage2_labels").get("splits", {}).get(train_split, {})
+    used = lab.get("quality_all", {}).get("rendered")          # "rendered" = the maps the label file holds
+    if used:
+        q["labels_cm"], q["labels_coverage"] = float(used["median_cm"]), float(used["coverage"])
+    st = _manifest_metrics(recs, "stage3_student").get("exact_nocs_err_cm_median")
+    if st is not None:
+        q["student_cm"] = float(st)
+    return q
+
+
 def _replicate_name(seed: int) -> str:
     return f"M@seed{seed}"
 
@@ -91,6 +112,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
             "overrides": list(row.overrides + extra), "seed": cfg.run.seed,
             "pnp": _ap(ev, split, row.variant), "pnp_fusion": _ap(ev, split, row.variant + "_fusion"),
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
+            **_label_and_student_quality(recs, cfg.dataset.train_split),
             "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
         }
         if extra:
@@ -135,11 +157,14 @@ def verdicts(results: dict) -> dict[str, str]:
 
 def format_markdown(results: dict) -> str:
     v = verdicts(results)
-    lines = ["| row | setting | AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | paper's direction here |",
-             "|---|---|---|---|---|"]
+    lines = ["| row | setting | labels: median cm (mask labelled) | student: median cm | "
+             "AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | paper's direction here |",
+             "|---|---|---|---|---|---|---|"]
     f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
     for name, r in results.items():
-        lines.append(f"| {name} | {r['title']} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | {v[name]} |")
+        lab = "–" if r.get("labels_cm") is None else f"{r['labels_cm']:.1f} ({100 * r['labels_coverage']:.0f} %)"
+        stu = "–" if r.get("student_cm") is None else f"{r['student_cm']:.1f}"
+        lines.append(f"| {name} | {r['title']} | {lab} | {stu} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | {v[name]} |")
     any_row = next(iter(results.values()), None)
     if any_row:
         lines.append(f"\nBase detector: {f(any_row['base'])}; oracle-NOCS PnP + fusion (bound): "

@@ -206,6 +206,11 @@ def test_ablate_reuses_the_run_and_writes_the_table_row_by_row(tiny_run):
     assert other != main4 and (other / "manifest.json").exists()
     ev2 = json.loads((other / "eval.json").read_text())["val"]
     assert res["noscore"]["pnp"] == ev2["pnp"]["AP40"]["3d"]["moderate"]
+    q = json.loads((_artifact(tmp, "stage2_labels") / "quality.json").read_text())["train"]["buckets"]["all"]
+    assert res["M"]["labels_cm"] == pytest.approx(q["sources"]["rendered"]["median_cm"])
+    assert res["noscore"]["labels_cm"] == res["M"]["labels_cm"]          # same stage 2, reused
+    m3 = json.loads((_artifact(tmp, "stage3_student") / "manifest.json").read_text())["metrics"]
+    assert res["M"]["student_cm"] == pytest.approx(m3["exact_nocs_err_cm_median"])
     md = out.with_suffix(".md").read_text()
     assert "| M | NeurOCS-M (masks) |" in md and "| noscore |" in md and "paper: worse than M" in md
 

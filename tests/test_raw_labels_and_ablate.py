@@ -48,7 +48,9 @@ def test_ablation_verdicts():
     assert "does NOT hold" in v["noKL"] and "(13.00 vs 12.00)" in v["noKL"]   # paper: no KL is worse
     assert "holds" in v["ML"] and "NOT" not in v["ML"]
     md = A.format_markdown(res)
-    assert "| noKL | k | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
+    assert "| noKL | k | – | – | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
+    res["noKL"].update(labels_cm=6.25, labels_coverage=0.981, student_cm=24.04)
+    assert "| noKL | k | 6.2 (98 %) | 24.0 | 9.00 | 13.00 |" in A.format_markdown(res)
     with pytest.raises(ValueError, match="unknown ablation rows"):
         A.run_ablation(None, [], ["nope"])
 
