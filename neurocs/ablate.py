@@ -86,7 +86,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
 
     ref_seeds: the reference row M is run again with each of these ``run.seed`` values (every stage
     retrained, stage 1 included) as rows "M@seed<s>"; their spread is the run-to-run noise the verdicts
-    compare each difference with. on_row(results so far) is called after every row (the CLI writes the
+    compare each difference with (see ``verdicts``). on_row(results so far) is called after every row (the CLI writes the
     table then, so a killed ablation keeps its finished rows; their stages are cached, so a re-run only
     runs the rest)."""
     from neurocs.pipeline import run_pipeline
@@ -122,20 +122,26 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
     return out
 
 
-def seed_spread(results: dict, ref: str = "M", field: str = "pnp_fusion") -> tuple[float, int] | None:
-    """(max − min, number of runs) of the reference row's AP over its seed replicates; None without any."""
-    vals = [r[field] for n, r in results.items()
+def reference_stats(results: dict, ref: str = "M", field: str = "pnp_fusion") -> dict | None:
+    """Mean, sample standard deviation, min, max and count of the reference row's AP over itself and its
+    seed replicates ("M@seed<s>" rows); None with fewer than two runs."""
+    vals = [float(r[field]) for n, r in results.items()
             if (n == ref or r.get("replicate_of") == ref) and r.get(field) is not None]
     if len(vals) < 2 or ref not in results:
         return None
-    return max(vals) - min(vals), len(vals)
+    mean = sum(vals) / len(vals)
+    sd = (sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) ** 0.5
+    return {"mean": mean, "sd": sd, "min": min(vals), "max": max(vals), "n": len(vals)}
 
 
 def verdicts(results: dict) -> dict[str, str]:
-    """Whether each row's paper direction holds here (on PnP + fusion, AP40 3D Moderate). With seed
-    replicates of the reference row, a difference no larger than their spread is called within noise."""
+    """Whether each row's paper direction holds here (on PnP + fusion, AP40 3D Moderate).
+
+    With seed replicates of the reference row M, a row is compared with M's mean over its seeds and the
+    difference is called within noise when it is smaller than twice M's seed standard deviation (each
+    row is one seed, so its own draw carries about that noise); without replicates, with M itself."""
     by = {r.name: r for r in ROWS}
-    spread = seed_spread(results)
+    stats = reference_stats(results)
     out = {}
     for name, res in results.items():
         if res.get("replicate_of"):
@@ -146,11 +152,16 @@ def verdicts(results: dict) -> dict[str, str]:
         if not row.compare_to or ref is None or res["pnp_fusion"] is None or ref["pnp_fusion"] is None:
             out[name] = "reference row" if not row.compare_to else "n/a (reference row not run)"
             continue
-        a, b = res["pnp_fusion"], ref["pnp_fusion"]
+        a = res["pnp_fusion"]
+        seeded = stats is not None and row.compare_to == "M"
+        b = stats["mean"] if seeded else ref["pnp_fusion"]
         holds = a >= b if row.claim == "at least as good as" else a < b
-        text = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f})"
-        if spread is not None and row.compare_to == "M" and abs(a - b) <= spread[0]:
-            text += f", within the seed spread of M ({spread[0]:.2f})"
+        against = f"M's mean over {stats['n']} seeds" if seeded else row.compare_to
+        text = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f}, {against})"
+        if seeded:
+            band = 2.0 * stats["sd"]
+            text += (f"; within noise (|Δ| {abs(a - b):.2f} < 2 sd {band:.2f})" if abs(a - b) < band
+                     else f"; beyond noise (|Δ| {abs(a - b):.2f} ≥ 2 sd {band:.2f})")
         out[name] = text
     return out
 
@@ -169,11 +180,13 @@ def format_markdown(results: dict) -> str:
     if any_row:
         lines.append(f"\nBase detector: {f(any_row['base'])}; oracle-NOCS PnP + fusion (bound): "
                      f"{f(any_row['oracle_pnp_fusion'])} (AP40 3D Moderate, same val split).")
-    spread = seed_spread(results)
-    if spread is not None:
-        sp_pnp = seed_spread(results, field="pnp")
-        lines.append(f"Seed spread (max − min) of row M over {spread[1]} seeds: PnP + fusion {spread[0]:.2f}, "
-                     f"PnP only {sp_pnp[0]:.2f} AP; a difference to M no larger than that is noise here.")
+    st, sp = reference_stats(results), reference_stats(results, field="pnp")
+    if st is not None and sp is not None:
+        lines.append(f"Row M over {st['n']} seeds: PnP + fusion {st['mean']:.2f} ± {st['sd']:.2f} "
+                     f"(min {st['min']:.2f}, max {st['max']:.2f}), PnP only {sp['mean']:.2f} ± {sp['sd']:.2f} "
+                     f"(mean ± sample sd). Every other row is one seed (run.seed of the config).")
+    else:
+        lines.append("Every row is one seed: run with --ref-seeds to see which differences are noise.")
     return "\n".join(lines)
 
 

@@ -45,7 +45,7 @@ def test_ablation_verdicts():
            "ML": {"title": "l", "pnp": 11.0, "pnp_fusion": 12.5, "base": 5.0, "oracle_pnp_fusion": 30.0}}
     v = A.verdicts(res)
     assert v["M"] == "reference row"
-    assert "does NOT hold" in v["noKL"] and "(13.00 vs 12.00)" in v["noKL"]   # paper: no KL is worse
+    assert "does NOT hold" in v["noKL"] and "(13.00 vs 12.00, M)" in v["noKL"]   # paper: no KL is worse
     assert "holds" in v["ML"] and "NOT" not in v["ML"]
     md = A.format_markdown(res)
     assert "| noKL | k | – | – | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
@@ -55,18 +55,25 @@ def test_ablation_verdicts():
         A.run_ablation(None, [], ["nope"])
 
 
-def test_ablation_seed_spread_marks_differences_within_noise():
+def test_ablation_seed_replicates_set_the_reference_and_the_noise():
     row = lambda pf, **kw: {"title": "t", "pnp": pf - 2, "pnp_fusion": pf, "base": 5.0,  # noqa: E731
                             "oracle_pnp_fusion": 30.0, **kw}
-    res = {"M": row(10.0), "noKL": row(9.5), "B0": row(7.0),
-           "M@seed1": row(11.0, replicate_of="M"), "M@seed2": row(10.4, replicate_of="M")}
-    assert A.seed_spread(res) == (pytest.approx(1.0), 3)
+    # M over 3 seeds: 10, 11, 12 -> mean 11, sample sd 1 -> noise band 2 sd = 2
+    res = {"M": row(10.0), "noKL": row(9.5), "B0": row(7.0), "ML": row(10.5),
+           "M@seed1": row(11.0, replicate_of="M"), "M@seed2": row(12.0, replicate_of="M")}
+    st = A.reference_stats(res)
+    assert st["mean"] == pytest.approx(11.0) and st["sd"] == pytest.approx(1.0) and st["n"] == 3
+    assert (st["min"], st["max"]) == (10.0, 12.0)
     v = A.verdicts(res)
     assert v["M@seed1"] == "seed replicate of M"
-    assert "→ holds (9.50 vs 10.00), within the seed spread of M (1.00)" in v["noKL"]
-    assert "→ holds (7.00 vs 10.00)" in v["B0"] and "within" not in v["B0"]
+    assert v["noKL"] == ("paper: worse than M → holds (9.50 vs 11.00, M's mean over 3 seeds); "
+                         "within noise (|Δ| 1.50 < 2 sd 2.00)")
+    assert "→ holds (7.00 vs 11.00" in v["B0"] and "beyond noise (|Δ| 4.00 ≥ 2 sd 2.00)" in v["B0"]
+    assert "does NOT hold (10.50 vs 11.00" in v["ML"] and "within noise" in v["ML"]
     md = A.format_markdown(res)
-    assert "Seed spread (max − min) of row M over 3 seeds: PnP + fusion 1.00, PnP only 1.00 AP" in md
-    # without replicates there is no spread and no noise wording
-    assert A.seed_spread({"M": row(10.0)}) is None
-    assert "within" not in A.verdicts({"M": row(10.0), "noKL": row(9.9)})["noKL"]
+    assert "Row M over 3 seeds: PnP + fusion 11.00 ± 1.00 (min 10.00, max 12.00), PnP only 9.00 ± 1.00" in md
+    # without replicates: compared with M itself, no noise wording, and the table says so
+    assert A.reference_stats({"M": row(10.0)}) is None
+    v1 = A.verdicts({"M": row(10.0), "noKL": row(9.9)})["noKL"]
+    assert v1 == "paper: worse than M → holds (9.90 vs 10.00, M)"
+    assert "--ref-seeds" in A.format_markdown({"M": row(10.0)})
