@@ -182,9 +182,14 @@ def format_markdown(results: dict) -> str:
                      f"{f(any_row['oracle_pnp_fusion'])} (AP40 3D Moderate, same val split).")
     st, sp = reference_stats(results), reference_stats(results, field="pnp")
     if st is not None and sp is not None:
+        extra = ""
+        for field, what in (("labels_cm", "labels"), ("student_cm", "student")):
+            q = reference_stats(results, field=field)
+            if q is not None:
+                extra += f", {what} {q['mean']:.1f} ± {q['sd']:.1f} cm ({q['min']:.1f}–{q['max']:.1f})"
         lines.append(f"Row M over {st['n']} seeds: PnP + fusion {st['mean']:.2f} ± {st['sd']:.2f} "
-                     f"(min {st['min']:.2f}, max {st['max']:.2f}), PnP only {sp['mean']:.2f} ± {sp['sd']:.2f} "
-                     f"(mean ± sample sd). Every other row is one seed (run.seed of the config).")
+                     f"(min {st['min']:.2f}, max {st['max']:.2f}), PnP only {sp['mean']:.2f} ± {sp['sd']:.2f}"
+                     f"{extra} (mean ± sample sd). Every other row is one seed (run.seed of the config).")
     else:
         lines.append("Every row is one seed: run with --ref-seeds to see which differences are noise.")
     return "\n".join(lines)

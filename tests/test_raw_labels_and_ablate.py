@@ -72,6 +72,10 @@ def test_ablation_seed_replicates_set_the_reference_and_the_noise():
     assert "does NOT hold (10.50 vs 11.00" in v["ML"] and "within noise" in v["ML"]
     md = A.format_markdown(res)
     assert "Row M over 3 seeds: PnP + fusion 11.00 ± 1.00 (min 10.00, max 12.00), PnP only 9.00 ± 1.00" in md
+    for n, (lab, stu) in {"M": (5.0, 20.0), "M@seed1": (6.0, 22.0), "M@seed2": (7.0, 24.0)}.items():
+        res[n].update(labels_cm=lab, labels_coverage=0.98, student_cm=stu)
+    md = A.format_markdown(res)
+    assert "PnP only 9.00 ± 1.00, labels 6.0 ± 1.0 cm (5.0–7.0), student 22.0 ± 2.0 cm (20.0–24.0) (mean" in md
     # without replicates: compared with M itself, no noise wording, and the table says so
     assert A.reference_stats({"M": row(10.0)}) is None
     v1 = A.verdicts({"M": row(10.0), "noKL": row(9.9)})["noKL"]
