@@ -48,7 +48,7 @@ def worker(job: dict) -> None:
     from neurocs import distributed as D
     from neurocs.config import load_config
     from neurocs.pipeline import DataSource, StageContext
-    torch.set_num_threads(int(job["threads"]))
+    D.apply_threads(int(job["threads"]))          # torch, numba (the PnP in stage 3's step) and OpenCV
     shard = D.init_from_env("cpu")
     cfg = load_config(None, job["overrides"])
     work = Path(job["work"])

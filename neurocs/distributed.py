@@ -38,7 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["Shard", "parse_shard", "shard_range", "env_rank", "init_from_env", "current_shard", "barrier",
+__all__ = ["Shard", "parse_shard", "shard_range", "env_rank", "init_from_env", "current_shard", "apply_threads",
+           "process_threads", "barrier",
            "broadcast_object", "all_gather_object", "all_reduce_sum", "torchrun_command", "main"]
 
 
@@ -133,6 +134,35 @@ def current_shard() -> Shard:
     if dist.is_available() and dist.is_initialized():
         return Shard(dist.get_rank(), dist.get_world_size(), True)
     return Shard()
+
+
+def apply_threads(n: int) -> None:
+    """This process's CPU thread count, n >= 1, for every pool that runs our work: torch's intra-op
+    threads, numba's parallel loops (the CPU PnP, also inside stage 3's training step) and OpenCV."""
+    import cv2
+    import torch
+    n = max(1, int(n))
+    try:
+        import numba
+    except ImportError:          # numba is optional: the PnP then runs on torch
+        numba = None
+    if numba is not None:
+        # first: starting numba's OpenMP pool resets the process's OpenMP thread count to
+        # NUMBA_NUM_THREADS (all cores), which is torch's intra-op count too when torch uses the same
+        # libgomp — set after it, torch keeps n (tests/test_distributed.py checks both)
+        numba.set_num_threads(min(n, int(numba.config.NUMBA_NUM_THREADS)))
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+
+
+def process_threads(num_threads: int, shard: Shard) -> int:
+    """Threads for this process: ``run.num_threads`` (0 = every core) shared among the processes that
+    torchrun started on this node (``LOCAL_WORLD_SIZE``), at least one each. Sharing matters: two
+    stage-3 DDP processes on 2 cores with numba's default pool (one thread per core each) beside torch's
+    trained at 5 crops/s instead of ~45 (bench/bench_distributed.py)."""
+    total = num_threads if num_threads > 0 else (os.cpu_count() or 1)
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", "1")) if shard.group else 1
+    return max(1, total // max(1, local))
 
 
 def _grouped(shard: Shard) -> bool:

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
+from neurocs import distributed as D
 from neurocs.distributed import Shard
 
 STAGE_ORDER = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
@@ -233,13 +234,10 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
     (``Shard(rank, world, group=True)``; see :func:`_run_sharded`) or an independent ``--shard i/n`` part."""
     if shard is not None and shard.distributed:
         return _run_sharded(cfg, selection, force, stages, data, log, shard)
-    import torch
-
     log = log or (lambda s: print(s, file=sys.stderr))
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
-    if cfg.run.num_threads > 0:
-        torch.set_num_threads(cfg.run.num_threads)
+    D.apply_threads(D.process_threads(cfg.run.num_threads, Shard()))
     device = resolve_device(cfg.run.device)
     data = data or prepare_data(cfg, progress=cfg.run.progress)
     keys = stage_keys(cfg, stages, data.identity)
@@ -278,17 +276,12 @@ def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[
     and every rank runs the stage with ``ctx.shard`` (stages with ``scale == "none"`` run on rank 0 only).
     Independent ``--shard i/n`` processes (no group) run the parts of ``scale == "shard"`` stages into the
     shared work folder and publish nothing: a later run without ``--shard`` merges the parts and publishes."""
-    import torch
-
-    from neurocs import distributed as D
-
     main = shard.is_main
     user_log = log or (lambda s: print(s, file=sys.stderr))
     log = user_log if (main or not shard.group) else (lambda s: None)
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
-    if cfg.run.num_threads > 0:
-        torch.set_num_threads(cfg.run.num_threads)
+    D.apply_threads(D.process_threads(cfg.run.num_threads, shard))
     device = resolve_device(cfg.run.device)
     if shard.group:
         if main:

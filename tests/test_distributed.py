@@ -158,6 +158,34 @@ def test_shard_range_tiles_in_order():
             D.parse_shard(bad)
 
 
+def test_process_threads_share_the_cores_of_a_node(monkeypatch):
+    from neurocs.distributed import Shard, process_threads
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert process_threads(2, Shard()) == 2                      # not under torchrun: the whole count
+    assert process_threads(2, Shard(0, 2, True)) == 1            # 2 threads shared by 2 processes
+    assert process_threads(7, Shard(1, 4, True)) == 3
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")
+    assert process_threads(2, Shard(3, 8, True)) == 1            # never below one
+    assert process_threads(0, Shard()) == (os.cpu_count() or 1)  # 0 = every core
+
+
+def test_apply_threads_sets_torch_numba_and_opencv():
+    """In a fresh process (numba's OpenMP pool not started yet: starting it resets the OpenMP thread
+    count that torch reads, which made 2-process DDP on 2 cores run 4 busy threads)."""
+    pytest.importorskip("numba")
+    code = ("import numpy as np, torch, cv2, numba\n"
+            "torch.get_num_threads()\n"
+            "from neurocs.distributed import apply_threads\n"
+            "apply_threads(1)\n"
+            "f = numba.njit(parallel=True)(lambda a: a.sum())\n"
+            "assert f(np.ones(64)) == 64.0\n"
+            "print(torch.get_num_threads(), numba.get_num_threads(), cv2.getNumThreads())\n")
+    env = dict(os.environ, NUMBA_NUM_THREADS="2", OMP_NUM_THREADS="2")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["1", "1", "1"], out.stdout + out.stderr
+
+
 def test_torchrun_command_and_print_command(tmp_path):
     from click.testing import CliRunner
     from neurocs.cli import main

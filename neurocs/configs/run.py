@@ -11,7 +11,7 @@ class RunConfig:
     runs_dir: str = field(default="runs", metadata={"path": True})  # folder of all runs (relative to the config file)
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = CUDA when present, else CPU
     seed: int = 0  # global seed for every stage (each stage derives its own generator from it)
-    num_threads: int = 2  # torch intra-op threads on CPU (0 = torch's default)
+    num_threads: int = 2  # CPU threads: torch, numba (PnP), OpenCV; 0 = all cores; shared by a node's torchrun processes
     progress: bool = True  # show tqdm progress bars
 
 
