@@ -54,22 +54,20 @@ def _ap(eval_json: dict, split: str, variant: str) -> float | None:
         return None
 
 
-def _manifest_metrics(recs, stage: str) -> dict:
-    rec = next((r for r in recs if r.name == stage), None)
-    if rec is None or rec.path is None or not (rec.path / "manifest.json").exists():
-        return {}
-    return json.loads((rec.path / "manifest.json").read_text()).get("metrics", {})
+def _metrics(recs, stage: str) -> dict:
+    """The metrics a stage's run record carries (the ones its manifest.json holds)."""
+    return next((r.metrics for r in recs if r.name == stage), {}) or {}
 
 
 def _label_and_student_quality(recs, train_split: str) -> dict:
     """The row's stage-2 labels (median NOCS error × size against the exact NOCS, share of mask pixels
     labelled; train split) and its student's median NOCS error on val — what the AP differences come from."""
     q: dict = {"labels_cm": None, "labels_coverage": None, "student_cm": None}
-    lab = _manifest_metrics(recs, "stage2_labels").get("splits", {}).get(train_split, {})
+    lab = _metrics(recs, "stage2_labels").get("splits", {}).get(train_split, {})
     used = lab.get("quality_all", {}).get("rendered")          # "rendered" = the maps the label file holds
     if used:
         q["labels_cm"], q["labels_coverage"] = float(used["median_cm"]), float(used["coverage"])
-    st = _manifest_metrics(recs, "stage3_student").get("exact_nocs_err_cm_median")
+    st = _metrics(recs, "stage3_student").get("exact_nocs_err_cm_median")
     if st is not None:
         q["student_cm"] = float(st)
     return q
@@ -86,9 +84,9 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
 
     ref_seeds: the reference row M is run again with each of these ``run.seed`` values (every stage
     retrained, stage 1 included) as rows "M@seed<s>"; their spread is the run-to-run noise the verdicts
-    compare each difference with (see ``verdicts``). on_row(results so far) is called after every row (the CLI writes the
-    table then, so a killed ablation keeps its finished rows; their stages are cached, so a re-run only
-    runs the rest)."""
+    compare each difference with (see ``verdicts``). on_row(results so far) is called after every row
+    (the CLI writes the table then, so a killed ablation keeps its finished rows; their stages are
+    cached, so a re-run only runs the rest)."""
     from neurocs.pipeline import run_pipeline
 
     chosen = [r for r in ROWS if rows is None or r.name in rows]

@@ -158,8 +158,8 @@ def apply_threads(n: int) -> None:
 def process_threads(num_threads: int, shard: Shard) -> int:
     """Threads for this process: ``run.num_threads`` (0 = every core) shared among the processes that
     torchrun started on this node (``LOCAL_WORLD_SIZE``), at least one each. Sharing matters: two
-    stage-3 DDP processes on 2 cores with numba's default pool (one thread per core each) beside torch's
-    trained at 5 crops/s instead of ~45 (bench/bench_distributed.py)."""
+    stage-3 DDP processes on 2 cores, each with torch and numba pools of one thread per core, trained at
+    4.9 crops/s instead of 44 (bench/bench_distributed.py)."""
     total = num_threads if num_threads > 0 else (os.cpu_count() or 1)
     local = int(os.environ.get("LOCAL_WORLD_SIZE", "1")) if shard.group else 1
     return max(1, total // max(1, local))

@@ -16,9 +16,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
 
+from neurocs import distributed as D
 from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
-from neurocs import distributed as D
 from neurocs.distributed import Shard
 
 STAGE_ORDER = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")

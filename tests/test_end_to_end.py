@@ -143,11 +143,6 @@ def test_sigkill_during_stages_1_and_2_then_rerun_equals_uninterrupted(tiny_run)
             assert np.array_equal(fa[k][...], fb[k][...]), f"labels_train.h5/{k} differs after kill + re-run"
 
 
-def _same_tree_files(a: Path, b: Path, names: list[str]) -> None:
-    for n in names:
-        assert (a / n).read_bytes() == (b / n).read_bytes(), f"{n} differs after kill + re-run"
-
-
 def test_sigkill_during_stages_3_and_4_then_rerun_equals_uninterrupted(tiny_run):
     """Stages 3 and 4 killed mid-run: nothing is published, the re-run (stage 3 resuming from its epoch
     checkpoint) gives the uninterrupted run's model bit for bit and the same result files and AP."""
@@ -182,10 +177,11 @@ def test_sigkill_during_stages_3_and_4_then_rerun_equals_uninterrupted(tiny_run)
     a4, b4 = _artifact(tmp, "stage4_localize", runs), _artifact(tmp, "stage4_localize")
     files = sorted(str(p.relative_to(b4)) for p in (b4 / "results").rglob("*.txt"))
     assert files and files == sorted(str(p.relative_to(a4)) for p in (a4 / "results").rglob("*.txt"))
-    _same_tree_files(a4, b4, files + ["eval.json"])
+    for n in files + ["eval.json"]:
+        assert (a4 / n).read_bytes() == (b4 / n).read_bytes(), f"{n} differs after kill + re-run"
 
 
-def test_ablate_reuses_the_run_and_writes_the_table_row_by_row(tiny_run):
+def test_ablate_reuses_the_run_and_reads_each_rows_own_artifacts(tiny_run):
     """`ablate --rows M,noscore`: row M is the cached main run (its stage-4 key, its AP), the no-score row
     retrains stage 3 only; the JSON/markdown hold each row's AP as read from that row's eval.json."""
     tmp, _ = tiny_run

@@ -81,3 +81,39 @@ def test_ablation_seed_replicates_set_the_reference_and_the_noise():
     v1 = A.verdicts({"M": row(10.0), "noKL": row(9.9)})["noKL"]
     assert v1 == "paper: worse than M → holds (9.90 vs 10.00, M)"
     assert "--ref-seeds" in A.format_markdown({"M": row(10.0)})
+
+
+def test_run_ablation_reports_after_every_row_and_runs_the_seed_replicates(tmp_path, monkeypatch):
+    """run_pipeline stubbed: each call gets the config it was given and returns records whose stage-4
+    eval.json / stage-2 / stage-3 metrics encode that config, so the rows' figures can be checked."""
+    import json
+
+    import neurocs.pipeline as P
+    from neurocs.pipeline import StageRunRecord
+    calls = []
+
+    def fake_run(cfg, selection):
+        calls.append((cfg.run.seed, cfg.stage1.kl, selection))
+        d = tmp_path / f"s4_{len(calls)}"
+        d.mkdir()
+        ap = 10.0 + cfg.run.seed + (0.0 if cfg.stage1.kl else -3.0)
+        ev = {v: {"AP40": {"3d": {"moderate": ap + k}}} for k, v in
+              enumerate(["pnp", "pnp_fusion", "base", "oracle_pnp_fusion"])}
+        (d / "eval.json").write_text(json.dumps({cfg.stage4.splits[0]: ev}))
+        lab = {"splits": {"train": {"quality_all": {"rendered": {"median_cm": 5.0 + cfg.run.seed,
+                                                                 "coverage": 0.9}}}}}
+        return [StageRunRecord("stage2_labels", "k2", False, metrics=lab),
+                StageRunRecord("stage3_student", "k3", False, metrics={"exact_nocs_err_cm_median": 20.0}),
+                StageRunRecord("stage4_localize", f"k4_{len(calls)}", True, path=d)]
+
+    monkeypatch.setattr(P, "run_pipeline", fake_run)
+    seen = []
+    res = A.run_ablation(None, [], ["M", "noKL"], log=lambda s: None, on_row=lambda r: seen.append(list(r)),
+                         ref_seeds=[3, 5])
+    assert calls == [(0, True, "all"), (0, False, "all"), (3, True, "all"), (5, True, "all")]
+    assert seen == [["M"], ["M", "noKL"], ["M", "noKL", "M@seed3"], ["M", "noKL", "M@seed3", "M@seed5"]]
+    assert (res["M"]["pnp"], res["M"]["pnp_fusion"], res["noKL"]["pnp_fusion"]) == (10.0, 11.0, 8.0)
+    assert res["M@seed5"]["pnp_fusion"] == 16.0 and res["M@seed5"]["replicate_of"] == "M"
+    assert res["M@seed5"]["overrides"] == ["run.seed=5"] and "replicate_of" not in res["M"]
+    assert res["M@seed3"]["labels_cm"] == 8.0 and res["M"]["student_cm"] == 20.0
+    assert res["noKL"]["stage4_key"] == "k4_2"
