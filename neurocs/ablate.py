@@ -97,10 +97,10 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
     jobs = [(row.name, row, ()) for row in chosen]
     jobs += [(_replicate_name(int(sd)), ref, (f"run.seed={int(sd)}",)) for sd in ref_seeds]
     out: dict = {}
-    for name, row, extra in jobs:
+    for k, (name, row, extra) in enumerate(jobs, 1):
         t0 = time.time()
         cfg = load_config(config_path, list(base_overrides) + list(row.overrides) + list(extra))
-        log(f"[ablate] {name}: {row.title} ({' '.join(row.overrides + extra) or 'defaults'})")
+        log(f"[ablate {k}/{len(jobs)}] {name}: {row.title} ({' '.join(row.overrides + extra) or 'defaults'})")
         recs = run_pipeline(cfg, "all")
         s4 = [r for r in recs if r.name == "stage4_localize"][0]
         ev = json.loads((s4.path / "eval.json").read_text())
