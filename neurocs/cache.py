@@ -1,4 +1,4 @@
-"""The artifact store (DESIGN.md §4).
+"""The artifact store (docs/DESIGN.md §4).
 
     runs/<run-name>/<stage>/<key>/      a published artifact: its files, config.yaml, manifest.json (last)
     runs/<run-name>/<stage>/.<key>.partial/   work in progress (checkpoints live here; survives a kill)

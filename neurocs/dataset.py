@@ -2,7 +2,7 @@
 
 An *instance* is a label row whose type is in ``DatasetConfig.classes`` (Car by default). Its view holds
 the crop window (the 2D box enlarged, integer pixels, possibly extending beyond the image), and over that
-window: the image, the visible mask, the three-valued occupancy target of DESIGN.md §1, the depth
+window: the image, the visible mask, the three-valued occupancy target of docs/DESIGN.md §1, the depth
 completion back-projected to NOCS, the Lidar points inside the box in NOCS, and on the synthetic world
 the exact NOCS.
 

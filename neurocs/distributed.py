@@ -1,4 +1,4 @@
-"""Scaling out beyond one process on PyTorch's own distributed engine (DESIGN.md section 6).
+"""Scaling out beyond one process on PyTorch's own distributed engine (docs/DESIGN.md §6).
 
 Nothing here is home-made distribution: processes are started by ``torchrun`` (``torch.distributed.run``),
 joined by ``torch.distributed.init_process_group`` from torchrun's environment (``RANK``, ``WORLD_SIZE``,

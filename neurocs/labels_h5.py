@@ -1,4 +1,4 @@
-"""The label HDF5 schema (DESIGN.md §4): NOCS pseudo ground truth, one file per split.
+"""The label HDF5 schema (docs/DESIGN.md §4): NOCS pseudo ground truth, one file per split.
 
 Owned by the core so that stage 2 writes and stage 3 reads it without importing each other.
 

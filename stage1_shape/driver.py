@@ -1,4 +1,4 @@
-"""Stage 1 driver: fit the category-level deformable latent-grid NeRF (DESIGN.md section 1).
+"""Stage 1 driver: fit the category-level deformable latent-grid NeRF (docs/DESIGN.md §1).
 
 ``run(ctx)`` does, in ``ctx.work_dir``:
 

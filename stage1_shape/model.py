@@ -1,4 +1,4 @@
-"""Category-level deformable latent-grid NeRF (DESIGN.md section 1, stage 1).
+"""Category-level deformable latent-grid NeRF (docs/DESIGN.md §1, stage 1).
 
 Grid convention
 ---------------

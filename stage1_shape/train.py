@@ -75,7 +75,7 @@ class LossWeights:
 
 def loss_weights(variant: str, w_occ: float, w_rgb: float, w_lidar: float, w_depth: float, kl: bool,
                  w_kl: float, dense_prior: bool, w_prior: float) -> LossWeights:
-    """Which losses a variant uses (DESIGN.md section 1): Lidar NOCS in ML / MLC, completion NOCS in MC / MLC,
+    """Which losses a variant uses (docs/DESIGN.md §1): Lidar NOCS in ML / MLC, completion NOCS in MC / MLC,
     KL when ``kl``, the dense prior when ``dense_prior`` and the variant uses no Lidar (M, MC)."""
     if variant not in ("M", "ML", "MC", "MLC"):
         raise ValueError(f"stage1.variant must be M, ML, MC or MLC, got {variant!r}")

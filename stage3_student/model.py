@@ -1,6 +1,6 @@
 """The object-centric NOCS student (stage 3): crops, ResNet backbone, decoder, heads, score head, TTA.
 
-This module is the only part of stage 3 that stage 4 imports (DESIGN.md §3): it holds the model, the crop
+This module is the only part of stage 3 that stage 4 imports (docs/DESIGN.md §3): it holds the model, the crop
 transform used at train and test time, the Jacobian map and :func:`load_student`.
 
 Crops

@@ -5,7 +5,7 @@ Conventions are those of :mod:`neurocs.geometry` and :mod:`neurocs.pnp`: the PnP
 detector's size; image points are normalized with ``K`` of ``P2 = K [I | b]`` and the camera-2 offset
 ``b`` enters the projection.
 
-Scale fusion (DESIGN.md §1): with the detector's direct depth ``d`` and the PnP depth ``t_z``,
+Scale fusion (docs/DESIGN.md §1): with the detector's direct depth ``d`` and the PnP depth ``t_z``,
 ``k = (d + t_z) / (2 t_z)`` and the box is scaled by ``k`` about the *optical centre of camera 2*
 (``-b`` in the rect frame): ``s' = k s`` and ``t' + b = k (t + b)``, i.e. ``t' = k t + (k - 1) b``.
 Every point ``R x + t`` maps to ``k (R x + t + b) - b``, so its projection through ``P2`` is unchanged
