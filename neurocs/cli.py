@@ -205,10 +205,14 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, overrides):
     cfg = obj.load(overrides).synth
     changes = {k: v for k, v in (("frames", frames), ("seed", seed)) if v is not None}
     cfg = dataclasses.replace(cfg, **changes)
+    from neurocs.synth.world import SynthConfigError, WorldPathError
     out = Path(out_dir)
     if (out / "world.json").exists():
         raise click.ClickException(f"{out} already holds a world (world.json exists); choose another --out")
-    generate_world(cfg, out, progress=True)
+    try:
+        generate_world(cfg, out, progress=True)
+    except (SynthConfigError, WorldPathError) as e:
+        raise click.ClickException(str(e)) from None
     if preview:
         from neurocs.kitti import read_split
         ids = read_split(out / "ImageSets" / "train.txt")[:4]

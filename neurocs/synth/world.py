@@ -117,8 +117,12 @@ class FrameResult:
     n_rays: int       # rays cast (camera, shadows, Lidar, amodal)
 
 
+class SynthConfigError(ValueError):
+    """A synthetic-world config value is out of range; the message names the field."""
+
+
 def validate_config(cfg: SynthConfig) -> None:
-    """Raise ValueError naming the field when the config cannot describe a world."""
+    """Raise SynthConfigError (a ValueError) naming the field when the config cannot describe a world."""
     checks = [
         ("frames", cfg.frames >= 1, "must be >= 1"),
         ("val_fraction", 0.0 <= cfg.val_fraction <= 1.0, "must be in [0, 1]"),
@@ -134,7 +138,7 @@ def validate_config(cfg: SynthConfig) -> None:
     ]
     bad = [f"synth.{k} = {operator.attrgetter(k)(cfg)}: {msg}" for k, ok, msg in checks if not ok]
     if bad:
-        raise ValueError("invalid synthetic-world config: " + "; ".join(bad))
+        raise SynthConfigError("invalid synthetic-world config: " + "; ".join(bad))
 
 
 def _occlusion_level(frac: float) -> int:
@@ -211,18 +215,61 @@ def _worker(args):
     return make_frame(cfg, index, Path(root))
 
 
+class WorldPathError(ValueError):
+    """The output folder of a world cannot be used (it holds foreign files, cannot be created, ...)."""
+
+
+PARTIAL_MARKER = ".neurocs-synth-partial"  # written into the partial folder first: marks it as ours to delete
+
+
+def _is_world(path: Path) -> bool:
+    """True when ``path/world.json`` is a world file this generator wrote (its marker)."""
+    try:
+        return "generator_version" in json.loads((path / "world.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse an out_dir that holds anything but a world this generator made (only those are replaced)."""
+    if not out_dir.exists() and not out_dir.is_symlink():
+        return
+    if not out_dir.is_dir() or out_dir.is_symlink():
+        raise WorldPathError(f"{out_dir}: exists and is not a folder; choose another output folder")
+    try:
+        entries = sorted(p.name for p in out_dir.iterdir())
+    except OSError as e:
+        raise WorldPathError(f"{out_dir}: cannot list the folder: {e.strerror}") from None
+    if entries and not _is_world(out_dir):
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        raise WorldPathError(f"{out_dir}: holds {len(entries)} entries that are not a synthetic world ({shown}); "
+                             f"a world is written only into a new or empty folder (nothing was deleted)")
+    cwd = Path.cwd().resolve()
+    if out_dir.resolve() in (cwd, *cwd.parents):
+        raise WorldPathError(f"{out_dir}: is the working directory (or holds it); choose another output folder")
+
+
 def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> None:
     """Write the whole world into out_dir (built in ``out_dir.parent/.<name>.partial``, renamed when
-    complete; ``world.json`` is written last). An existing out_dir is replaced."""
+    complete, with ``world.json`` inside). out_dir must be new, empty or a world this generator wrote
+    (then it is replaced); anything else raises :class:`WorldPathError` and nothing is deleted."""
     from neurocs.synth.detector import simulate_detections
     from tqdm import tqdm
 
-    out_dir = Path(out_dir)
+    out_dir = Path(os.path.abspath(Path(out_dir).expanduser()))
     validate_config(cfg)
+    _check_out_dir(out_dir)
     part = out_dir.parent / f".{out_dir.name}.partial"
-    if part.exists():
+    if part.exists() or part.is_symlink():
+        if not (part / PARTIAL_MARKER).is_file() or part.is_symlink():
+            raise WorldPathError(f"{part}: exists but was not made by the world generator; remove it or choose "
+                                 f"another output folder")
         shutil.rmtree(part)
-    (part / "training").mkdir(parents=True)
+    try:
+        (part / "training").mkdir(parents=True)
+        (part / PARTIAL_MARKER).write_text("partial synthetic world: safe to delete\n")
+    except OSError as e:
+        raise WorldPathError(f"{part}: cannot create the output folder: {e.strerror or e}") from None
     n = cfg.frames
     jobs = [(cfg, i, str(part)) for i in range(n)]
     workers = max(1, min(cfg.workers, n, os.cpu_count() or 1))
@@ -248,12 +295,18 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
     simulate_detections(cfg, part)
     counts = {"frames": n, "train": len(train), "val": len(val), "cars": sum(r.n_cars for r in results),
               "label_rows": sum(r.n_rows for r in results), "lidar_points": sum(r.n_points for r in results)}
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    os.replace(part, out_dir)
-    K.atomic_write_text(out_dir / "world.json", json.dumps(
+    K.atomic_write_text(part / "world.json", json.dumps(
         {"identity": world_identity(cfg), "generator_version": GENERATOR_VERSION, "config": content_config(cfg),
          "counts": counts, "rays": sum(r.n_rays for r in results)}, indent=1, sort_keys=True) + "\n")
+    (part / PARTIAL_MARKER).unlink()
+    _check_out_dir(out_dir)  # again: the folder may have changed while generating
+    old = None
+    if out_dir.exists() and any(out_dir.iterdir()):  # a world of ours: moved aside, deleted after the swap
+        old = out_dir.parent / f".{out_dir.name}.old{os.getpid()}"
+        os.replace(out_dir, old)
+    os.replace(part, out_dir)  # onto a missing or empty folder: atomic, world.json inside
+    if old is not None:
+        shutil.rmtree(old)
 
 
 def is_complete(root: Path, cfg: SynthConfig | None = None) -> bool:
