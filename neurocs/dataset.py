@@ -25,13 +25,14 @@ import cv2
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs import kitti
+from neurocs import kins, kitti
 from neurocs.configs.run import DatasetConfig
 
 MIN_HEIGHT = (40.0, 25.0, 25.0)
 MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.30, 0.50)
 NOCS_MARGIN = 0.02  # a 3D point is "inside the box" if its NOCS is within 0.5 + this margin
+MIN_MASK_FRACTION = 0.5  # instance_format kins: fewer instance rows with a mask than this is an error
 
 
 def kitti_difficulty(height_px, occluded, truncated) -> np.ndarray:
@@ -200,6 +201,8 @@ class KittiDataset:
         self.synthetic = (self.root / "exact").is_dir() if synthetic is None else synthetic
         self._image_shape: tuple[int, int] | None = None
         self.classes = tuple(self.cfg.classes)
+        self._mask_counts: dict | None = None
+        self._masks_checked = False
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -212,6 +215,64 @@ class KittiDataset:
     def _kins(self):
         return self.train_dir / self.cfg.kins_json
 
+    def kins_index(self):
+        """The split's KINS json as a :class:`neurocs.kins.KinsIndex` (parsed once per process)."""
+        return kins.load_kins(self._kins)
+
+    def mask_counts(self) -> dict | None:
+        """How many instance rows (``classes``) of the split have a KINS mask, and why the others have none.
+
+        Reads the label files and the (cached) json only, decodes nothing; computed once per dataset.
+        Keys: ``rows``, ``with_mask``, ``no_frame`` (the json does not list the frame), ``no_category``
+        (the frame has no annotation of the row's category), ``low_iou`` (none with box IoU >= 0.5),
+        ``frames``, ``frames_in_json``, ``json``, ``generation``. None for ``instance_format: png``."""
+        if self.cfg.instance_format != "kins":
+            return None
+        if self._mask_counts is None:
+            idx = self.kins_index()
+            c = {"json": str(self._kins), "generation": idx.generation, "frames": len(self.frame_ids),
+                 "frames_in_json": 0, "rows": 0, "with_mask": 0, "no_frame": 0, "no_category": 0, "low_iou": 0}
+            examples: dict[str, list[str]] = {}
+            for fid in self.frame_ids:
+                L = self.labels(fid)
+                c["frames_in_json"] += idx.annotations(fid) is not None
+                rows = self.instance_rows(L)
+                if not len(rows):
+                    continue
+                m = kins.match_frame(idx, fid, L.type[rows], L.bbox[rows], kins.MIN_IOU)
+                c["rows"] += len(rows)
+                for r, why in zip(rows, m.reason):
+                    key = why or "with_mask"
+                    c[key] = c.get(key, 0) + 1
+                    if why:
+                        examples.setdefault(why, []).append(f"{fid}/{r}")
+            c["examples"] = {k: v[:5] for k, v in examples.items()}
+            self._mask_counts = c
+        return self._mask_counts
+
+    def check_masks(self) -> dict | None:
+        """:meth:`mask_counts`, raising :class:`~neurocs.kitti.KittiFormatError` when fewer than
+        ``MIN_MASK_FRACTION`` of the split's instance rows have a mask (a wrong file or frame link would
+        otherwise train on empty masks); a warning names the count when some rows have none."""
+        c = self.mask_counts()
+        if c is None or c["rows"] == 0:
+            return c
+        missing = c["rows"] - c["with_mask"]
+        what = (f"{c['with_mask']} of {c['rows']} {'/'.join(self.classes)} rows of split {self.split} "
+                f"({len(self.frame_ids)} frames, {self.root}) have a KINS mask; without one: {c['no_frame']} in "
+                f"frames the json does not list ({c['frames'] - c['frames_in_json']} frames), {c['no_category']} in "
+                f"frames without an annotation of their category, {c['low_iou']} with no annotation box at IoU >= "
+                f"{kins.MIN_IOU} (e.g. {c['examples']})")
+        if c["with_mask"] < MIN_MASK_FRACTION * c["rows"]:
+            raise kitti.KittiFormatError(
+                f"{self._kins}: only {what}. Check that dataset.kins_json is the KINS file of KITTI's training "
+                f"images (update_train_2020.json or instances_train.json), that its images[].file_name hold the "
+                f"frame numbers (000123.png) and images[].id the annotations' image_id, that its categories name "
+                f"'car' (KINS id 4), and that label_2 is KITTI's")
+        if missing:
+            warnings.warn(f"{self._kins}: {what}")
+        return c
+
     def _instance_ids(self, fid: str, labels: kitti.Labels, shape) -> np.ndarray | None:
         if self.cfg.instance_format == "png":
             p = self.train_dir / self.cfg.instance_dir / f"{fid}.png"
@@ -223,13 +284,17 @@ class KittiDataset:
             if ids.max(initial=0) > len(labels):
                 raise kitti.KittiFormatError(f"{p}: instance id {ids.max()} but the label file has {len(labels)} rows")
             return ids
-        vis, _, layer = kitti.read_kins_masks(self._kins, int(fid), labels, shape)
+        if not self._masks_checked:
+            self.check_masks()
+            self._masks_checked = True
+        idx = self.kins_index()
+        m = kins.match_frame(idx, fid, labels.type, labels.bbox, kins.MIN_IOU)  # same matching as mask_counts
         ids = np.zeros(shape, np.int32)
-        # paint far to near so that the nearest layer wins where masks overlap
-        order = np.argsort(-np.where(layer >= 0, layer, -1))
-        for r in order:
-            if layer[r] >= 0:
-                ids[vis[r]] = r + 1
+        # every labelled object with a mask (all categories: closer objects make pixels unknown); paint far to
+        # near (larger layer first) so that the nearest layer wins where visible masks overlap
+        matched = [(a.layer, r, a) for r, a in enumerate(m.ann) if a is not None]
+        for _, r, a in sorted(matched, key=lambda t: (-t[0], t[1])):
+            ids[idx.decode(a.visible, shape)] = r + 1
         return ids
 
     def frame(self, fid: str) -> Frame:

@@ -7,7 +7,7 @@
 * depth completion PNG: uint16, metres x 256, 0 = invalid. PENet writes a 352 x 1216 bottom crop
   (rows H-352.., columns centred); :func:`read_depth_png` maps it back onto the full image.
 * instance PNG (our format): uint16, 0 = background, k = label row k + 1.
-* KINS-style COCO json: polygons or RLE per instance, matched to label rows by 2D IoU.
+* KINS-style COCO json: polygons or RLE per instance, matched to label rows by 2D IoU (neurocs/kins.py).
 """
 from __future__ import annotations
 
@@ -25,8 +25,31 @@ RESULT_COLUMNS = 16
 _FIELDS = ["type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x", "y", "z", "ry", "score"]
 
 
+# the object types of KITTI's label_2 (compared case-insensitively, as the evaluators do)
+KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+_KITTI_TYPES_LOWER = {t.lower() for t in KITTI_TYPES}
+
+
 class KittiFormatError(ValueError):
     """A KITTI file is malformed. The message names the file (and line / field where known)."""
+
+
+def read_text_file(path, what: str = "file") -> str:
+    """A text file as UTF-8 (a leading byte-order mark, as Windows editors write it, is dropped). A byte
+    that is not UTF-8 is an error naming the file and line; a missing file names the file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise KittiFormatError(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise KittiFormatError(f"{path}: is a folder, expected a {what}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+        raise KittiFormatError(f"{path}:{line}: byte 0x{data[e.start]:02x} at column {col} is not UTF-8 text") from None
 
 
 @dataclass
@@ -68,18 +91,24 @@ class Labels:
             score=np.ones(n) if score is None else np.asarray(score, np.float64).reshape(n))
 
 
-def read_label(path, result: bool | None = False) -> Labels:
-    """Read a label_2 file (result=False, 15 columns), a result file (True, 16) or either (None)."""
+def read_label(path, result: bool | None = False, types=KITTI_TYPES) -> Labels:
+    """Read a label_2 file (result=False, 15 columns), a result file (True, 16) or either (None).
+
+    The type of each row must be one of ``types`` (KITTI's, case-insensitively; None = any name), so a
+    misspelt class is an error naming file and line rather than an object no evaluator counts."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiFormatError(f"{path}: file not found") from None
+    text = read_text_file(path, "file")
+    allowed_types = None if types is None else ({t.lower() for t in types} if types is not KITTI_TYPES
+                                                else _KITTI_TYPES_LOWER)
     rows = []
-    for lineno, line in enumerate(text.splitlines(), 1):
+    for lineno, line in enumerate(text.split("\n"), 1):  # "\n" only: line numbers as an editor counts them
+        line = line.rstrip("\r")
         if not line.strip():
             continue
         parts = line.split()
+        if allowed_types is not None and parts[0].lower() not in allowed_types:
+            raise KittiFormatError(f"{path}:{lineno}: unknown object type {parts[0]!r} "
+                                   f"(KITTI types: {', '.join(KITTI_TYPES if types is KITTI_TYPES else types)})")
         allowed = {False: (LABEL_COLUMNS,), True: (RESULT_COLUMNS,), None: (LABEL_COLUMNS, RESULT_COLUMNS)}[result]
         if len(parts) not in allowed:
             want = " or ".join(str(a) for a in allowed)
@@ -149,10 +178,8 @@ _CALIB_ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_
 
 def read_calib(path) -> Calib:
     path = Path(path)
-    if not path.exists():
-        raise KittiFormatError(f"{path}: calibration file not found")
     found: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text_file(path, "calibration file").splitlines(), 1):
         if not line.strip():
             continue
         if ":" not in line:
@@ -237,13 +264,15 @@ def write_png(path, array: np.ndarray) -> None:
 
 def read_split(path) -> list[str]:
     path = Path(path)
-    if not path.exists():
-        raise KittiFormatError(f"{path}: split file not found")
-    ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    for i, fid in enumerate(ids, 1):
-        if not fid.isdigit():
+    ids = []
+    for i, line in enumerate(read_text_file(path, "split file").splitlines(), 1):
+        fid = line.strip()
+        if not fid:
+            continue
+        if not (fid.isascii() and fid.isdigit()):
             raise KittiFormatError(f"{path}:{i}: frame id {fid!r} is not a number")
-    return [f"{int(x):06d}" for x in ids]
+        ids.append(f"{int(fid):06d}")
+    return ids
 
 
 def write_split(path, ids) -> None:
@@ -297,63 +326,25 @@ def write_instance_png(path, ids: np.ndarray) -> None:
 
 
 # ---------------------------------------------------------------- KINS / COCO masks
-
-def rle_decode(rle: dict, height: int, width: int) -> np.ndarray:
-    """COCO RLE (uncompressed ``counts`` list or compressed string) -> bool mask [H, W] (column-major)."""
-    counts = rle["counts"]
-    if isinstance(counts, str):
-        counts = _rle_string_to_counts(counts)
-    flat = np.zeros(height * width, dtype=bool)
-    pos, val = 0, False
-    for c in counts:
-        if val:
-            flat[pos:pos + c] = True
-        pos += c
-        val = not val
-    return flat.reshape(width, height).T
-
-
-def _rle_string_to_counts(s: str) -> list[int]:
-    """Decode pycocotools' compressed RLE string (LEB128-like, 5 bits per char, delta-coded)."""
-    counts: list[int] = []
-    p = 0
-    while p < len(s):
-        x, k, more = 0, 0, True
-        while more:
-            c = ord(s[p]) - 48
-            x |= (c & 0x1F) << (5 * k)
-            more = bool(c & 0x20)
-            p += 1
-            k += 1
-            if not more and (c & 0x10):
-                x |= -1 << (5 * k)
-        if len(counts) > 2:
-            x += counts[-2]
-        counts.append(x)
-    return counts
-
+# The KINS reader lives in neurocs/kins.py (parsed once per process, indexed by frame, pycocotools
+# decoding); these names stay here for existing callers.
 
 def rle_encode(mask: np.ndarray) -> dict:
-    """bool [H, W] -> uncompressed COCO RLE (column-major runs, starting with a run of zeros)."""
-    flat = np.asarray(mask, bool).T.ravel()
-    if flat.size == 0:
-        return {"counts": [], "size": [int(mask.shape[0]), int(mask.shape[1])]}
-    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    runs = np.diff(np.concatenate([[0], change, [flat.size]])).tolist()
-    if flat[0]:
-        runs = [0] + runs
-    return {"counts": [int(r) for r in runs], "size": [int(mask.shape[0]), int(mask.shape[1])]}
+    """bool [H, W] -> uncompressed COCO RLE (see :func:`neurocs.kins.rle_encode`)."""
+    from neurocs import kins
+    return kins.rle_encode(mask)
+
+
+def rle_decode(rle: dict, height: int, width: int) -> np.ndarray:
+    """COCO RLE (uncompressed or compressed) -> bool [H, W], decoded by pycocotools."""
+    from neurocs import kins
+    return kins.rle_decode(rle, height, width)
 
 
 def decode_segmentation(seg, height: int, width: int) -> np.ndarray:
-    """Polygons (list of [x0, y0, x1, y1, ...]) or RLE -> bool mask [H, W]."""
-    if isinstance(seg, dict):
-        return rle_decode(seg, height, width)
-    mask = np.zeros((height, width), np.uint8)
-    for poly in seg:
-        pts = np.round(np.asarray(poly, np.float64).reshape(-1, 2)).astype(np.int32)
-        cv2.fillPoly(mask, [pts], 1)
-    return mask.astype(bool)
+    """Polygons or COCO RLE -> bool [H, W], rasterized by pycocotools (:func:`neurocs.kins.decode_segmentation`)."""
+    from neurocs import kins
+    return kins.decode_segmentation(seg, height, width)
 
 
 def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -369,69 +360,60 @@ def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
-def read_kins_masks(path, image_id: int, labels: Labels, image_shape, min_iou: float = 0.5):
-    """Masks of one frame from a KINS-style COCO json, matched to label rows by 2D IoU.
+def read_kins_masks(path, frame, labels: Labels, image_shape, min_iou: float = 0.5):
+    """Masks of one frame (``"000123"`` or 123) from a KINS json, matched to label rows of the same
+    category by 2D IoU (:func:`neurocs.kins.match_frame`; the json is parsed once per process).
 
-    Returns (visible [N, H, W] bool, amodal [N, H, W] bool, layer [N] int, -1 where unmatched).
-    Each annotation may carry ``i_segm`` (inmodal/visible) and ``a_segm`` (amodal), or plain
-    ``segmentation`` (taken as visible); ``ico_id``/``layer_order`` keeps KINS's depth order
-    (smaller = closer). Matching is greedy by IoU of the annotation's ``bbox`` (x, y, w, h) to the label's
-    2D box."""
-    path = Path(path)
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise KittiFormatError(f"{path}: cannot read KINS json: {e}") from None
+    Returns (visible [N, H, W] bool, amodal [N, H, W] bool, layer [N] int, -1 where unmatched)."""
+    from neurocs import kins
+    idx = kins.load_kins(path)
+    fid = f"{int(frame):06d}"
     H, W = image_shape
-    anns = [a for a in data.get("annotations", []) if int(a.get("image_id", -1)) == int(image_id)]
     n = len(labels)
     vis = np.zeros((n, H, W), bool)
     amo = np.zeros((n, H, W), bool)
     layer = np.full(n, -1, np.int64)
-    if not anns or n == 0:
-        return vis, amo, layer
-    boxes = np.array([[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
-                      for a in anns], np.float64)
-    iou = box_iou_2d(labels.bbox, boxes)
-    used_l, used_a = set(), set()
-    for flat in np.argsort(-iou, axis=None):
-        li, ai = np.unravel_index(flat, iou.shape)
-        if iou[li, ai] < min_iou:
-            break
-        if li in used_l or ai in used_a:
-            continue
-        used_l.add(li)
-        used_a.add(ai)
-        a = anns[ai]
-        try:
-            vseg = a.get("i_segm", a.get("inmodal_seg", a.get("segmentation")))
-            aseg = a.get("a_segm", a.get("amodal_seg", vseg))
-            vis[li] = decode_segmentation(vseg, H, W)
-            amo[li] = decode_segmentation(aseg, H, W)
-        except (KeyError, TypeError, ValueError) as e:
-            raise KittiFormatError(f"{path}: annotation {a.get('id', ai)} has a bad segmentation: {e}") from None
-        layer[li] = int(a.get("layer_order", a.get("ico_id", ai)))
+    m = kins.match_frame(idx, fid, labels.type, labels.bbox, min_iou, (H, W))
+    for r, a in enumerate(m.ann):
+        if a is not None:
+            vis[r] = idx.decode(a.visible, (H, W))
+            amo[r] = vis[r] if a.amodal is a.visible else idx.decode(a.amodal, (H, W))
+            layer[r] = a.layer
     return vis, amo, layer
 
 
 def write_kins_json(path, frames: list[dict]) -> None:
-    """frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer)]};
-    visible / amodal are bool masks [H, W] or already RLE-encoded dicts (:func:`rle_encode`)."""
+    """Write a KINS-2020-style json (``i_segm`` / ``a_segm`` RLE, ``a_bbox`` / ``i_bbox``, KINS category ids).
+
+    frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer
+    [, kitti_type])]} (type "Car" when left out); visible / amodal are bool masks [H, W] or uncompressed RLE
+    dicts (:func:`rle_encode`). ``bbox`` is the label's 2D box x1 y1 x2 y2 (written as x, y, w, h)."""
+    from neurocs import kins
+
     def rle(m):
         return m if isinstance(m, dict) else rle_encode(m)
+
+    def vis_box(r):
+        x, y, w, h = kins.mask_utils.toBbox(kins._to_rle(r, *r["size"])).tolist()
+        return [float(x), float(y), float(w), float(h)]
 
     images, anns = [], []
     aid = 1
     for f in frames:
         images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
-        for row, bbox, vis, amo, layer in f["masks"]:
+        for m in f["masks"]:
+            row, bbox, vis, amo, layer = m[:5]
+            ktype = m[5] if len(m) > 5 else "Car"
             x1, y1, x2, y2 = [float(v) for v in bbox]
             vis, amo = rle(vis), rle(amo)
-            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": 1, "label_row": int(row),
-                         "bbox": [x1, y1, x2 - x1, y2 - y1], "i_segm": vis, "a_segm": amo,
-                         "area": int(sum(vis["counts"][1::2])), "layer_order": int(layer), "iscrowd": 0})
+            box = [x1, y1, x2 - x1, y2 - y1]
+            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": kins.KITTI_TO_KINS_ID.get(ktype, 8),
+                         "label_row": int(row), "bbox": box, "a_bbox": box, "i_bbox": vis_box(vis),
+                         "i_segm": vis, "a_segm": amo, "area": int(sum(vis["counts"][1::2])),
+                         "layer_order": int(layer), "iscrowd": 0})
             aid += 1
-    data = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}
+    cats = [{"id": k, "name": v} for k, v in kins.KINS_CATEGORIES.items()]
+    data = {"images": images, "annotations": anns, "categories": cats}
     atomic_write_text(path, json.dumps(data, separators=(",", ":")))
 
 

@@ -84,10 +84,13 @@ def test_rle_and_polygon_masks_and_kins_matching(tmp_path):
     m[3:9, 5:12] = True
     rle = kitti.rle_encode(m)
     assert (kitti.rle_decode(rle, H, W) == m).all()
-    # compressed string form: pycocotools encodes counts [0, 4] ... hand case: "04" -> [0, 4]
-    assert kitti._rle_string_to_counts("04") == [0, 4]
-    poly = kitti.decode_segmentation([[5, 3, 11, 3, 11, 8, 5, 8]], H, W)
-    assert poly[3:9, 5:12].all() and poly.sum() == m.sum()
+    # compressed string form (pycocotools): counts [0, 4, 596] on a 20 x 30 image is "04db0"
+    four = kitti.rle_decode({"size": [H, W], "counts": "04db0"}, H, W)
+    assert four[0:4, 0].all() and four.sum() == 4
+    # polygons in pixel-edge coordinates: the 7 x 6 rectangle [5, 12] x [3, 9] covers exactly m's pixels
+    # (pycocotools: a pixel is inside when its centre is; the old cv2.fillPoly of rounded vertices took 8 x 7)
+    poly = kitti.decode_segmentation([[5, 3, 12, 3, 12, 9, 5, 9]], H, W)
+    assert (poly == m).all()
     labels = kitti.Labels.from_arrays(["Car", "Car"], [0, 0], [0, 1], [0, 0], [[20, 0, 29, 10], [5, 3, 12, 9]],
                                       [[1, 1, 1]] * 2, [[0, 0, 10]] * 2, [0, 0])
     m2 = np.zeros((H, W), bool)

@@ -190,7 +190,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
                      ("alpha", float(G.alpha_from_ry(o.ry, loc[0], loc[2]))), ("bbox", box), ("dims", o.dims_hwl),
                      ("loc", loc), ("ry", o.ry)):
             rows[k].append(v)
-        kins.append((row, [float(x) for x in box], K.rle_encode(vis), K.rle_encode(amo), row))
+        kins.append((row, [float(x) for x in box], K.rle_encode(vis), K.rle_encode(amo), row, o.label_type))
     labels = K.Labels.from_arrays(**rows) if cand else K.Labels()
     nocs = cam.nocs.copy()
     nocs[instance == 0] = 0  # NOCS only on labelled (visible) car pixels
