@@ -1,19 +1,21 @@
-"""Stage 4 driver: NOCS correspondences -> batched 4-DoF PnP -> (score, scale fusion) -> KITTI results.
+"""Stage 4 driver: NOCS correspondences -> batched 4-DoF PnP -> variants (score, fusion, selection) -> KITTI
+results, evaluation and an error analysis.
 
 For every split of ``section.splits`` and every base-detector detection it gathers correspondences from
 the NOCS source (``student``: the stage-3 crop student; ``oracle``: the synthetic world's exact NOCS),
-solves all detections of the split in big batches, and writes side-by-side variants, each evaluated:
+solves all detections of the split in big batches, and writes side-by-side variants
+(:mod:`stage4_localize.variants` defines each), each evaluated and each with its counts of detections that
+took the PnP box and that kept the detector's, and why:
 
-    variants/base/<split>/data/            the detector's own rows
-    variants/pnp/<split>/data/             PnP pose (detector size), score (student: IoU head x det score)
-    variants/pnp_fusion/<split>/data/      + scale fusion with the detector's direct depth
-    variants/oracle_pnp[_fusion]/...       exact NOCS (synthetic world, oracle_reference, student source)
-    variants/pnp_fusion_no_tta/...         student: no flip test-time augmentation
-    variants/pnp_fusion_no_score/...       student: detector score only
-    results/<split>/data/NNNNNN.txt        the primary variant (pnp_fusion if fusion else pnp)
-    eval.json, eval_table.txt, pr_<split>.png, pictures/<split>_<fid>.png
+    variants/<name>/<split>/data/         base, pnp, pnp_fusion, hybrid_iou, base_pnp_yaw, pnp_fusion_no_tta,
+                                          pnp_fusion_no_score, oracle_pnp[_fusion], swap_* (oracle swaps)
+    results/<split>/data/NNNNNN.txt       the primary variant (stage4.primary; default pnp_fusion)
+    eval.json                             {split: {variant: AP tables + "counts" + "description" + "oracle"}}
+    eval_table.txt, pr_<split>.png, pictures/<split>_<fid>.png
+    analysis.json, analysis/*.png         error analysis (stage4_localize.analysis)
 
-Detections that cannot be solved keep the detector's row and are counted by reason (metrics).
+A PnP variant takes the PnP box for every detection with a solution; only true failures (too few
+correspondences, non-finite, behind the camera; oracle: no matching GT) keep the detector's row.
 
 Under torchrun (``ctx.shard.group``) each rank gathers the correspondences (student forward passes) of
 its contiguous block of frames; the blocks are all-gathered in frame order, rank 0 solves every detection
@@ -34,15 +36,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from neurocs import distributed as D
+from neurocs import collective as D
 from neurocs import geometry as geo
 from neurocs import kitti
 from neurocs import viz
 from neurocs.dataset import KittiDataset
 from neurocs.pipeline import PipelineError, StageContext, StageSpec
+from stage4_localize import analysis as A
 from stage4_localize import localize as L
+from stage4_localize import variants as V
 
-OTHER_CLASS = 6  # status of detections of another class: passed through untouched, not counted
+OTHER_CLASS = int(L.OTHER_CLASS)  # detections of another class: passed through untouched, not counted
 PRED_BATCH = 64  # crops per student forward pass
 
 
@@ -105,6 +109,7 @@ def read_detections(det_dir: Path, frame_ids: list[str], classes, calibs: dict[s
                            dropped=dropped, missing_files=missing)
 
 
+
 # ------------------------------------------------------------------------------------------ sources
 
 def oracle_frame(frame, det: kitti.Labels, classes) -> tuple[list[L.Correspondences], np.ndarray]:
@@ -129,22 +134,15 @@ def oracle_frame(frame, det: kitti.Labels, classes) -> tuple[list[L.Corresponden
 
 
 def _map_pred(pred, fn):
-    """Apply fn to every tensor field of a StudentPrediction (NamedTuple or dataclass)."""
-    if hasattr(pred, "_fields"):
-        return type(pred)(*[fn(v) if torch.is_tensor(v) else v for v in pred])
-    if dataclasses.is_dataclass(pred):
-        return dataclasses.replace(pred, **{f.name: fn(getattr(pred, f.name)) for f in dataclasses.fields(pred)
-                                            if torch.is_tensor(getattr(pred, f.name))})
-    raise TypeError(f"stage4: unexpected student prediction type {type(pred)}")
+    """Apply fn to every tensor field of a StudentPrediction (a dataclass)."""
+    return dataclasses.replace(pred, **{f.name: fn(getattr(pred, f.name)) for f in dataclasses.fields(pred)
+                                        if torch.is_tensor(getattr(pred, f.name))})
 
 
 def _cat_preds(preds):
     if len(preds) == 1:
         return preds[0]
     first = preds[0]
-    if hasattr(first, "_fields"):
-        return type(first)(*[torch.cat([getattr(p, f) for p in preds]) if torch.is_tensor(getattr(first, f))
-                             else getattr(first, f) for f in first._fields])
     return dataclasses.replace(first, **{f.name: torch.cat([getattr(p, f.name) for p in preds])
                                          for f in dataclasses.fields(first) if torch.is_tensor(getattr(first, f.name))})
 
@@ -166,26 +164,84 @@ def student_correspondences(pred, windows, det: kitti.Labels, K, fg_threshold: f
             for r in range(len(det))]
 
 
-# ------------------------------------------------------------------------------------------ variants
 
-def variant_rows(sd: SplitDetections, status, yaw, center, dims, score) -> dict[str, kitti.Labels]:
-    """Result rows per frame from flat per-detection arrays (status != SOLVED keeps the detector's row)."""
+# ------------------------------------------------------------------------------------------ gather
+
+@dataclass
+class Gathered:
+    """Everything stage 4 collects per detection before solving (flat over a split)."""
+    corr: dict                      # source -> [N] Correspondences ("student", "student_no_tta", "oracle")
+    pre: dict                       # source -> [N] pre-status (OTHER_CLASS, NO_MATCH or SOLVED)
+    preds: dict                     # frame id -> (student prediction, windows)
+    preds_no_tta: dict
+    nocs_pics: dict                 # frame id -> NOCS picture
+    nocs_records: dict              # detection index -> analysis.nocs_error_record (synthetic world, student)
+
+
+def _student_nocs_records(frame, det, idx, pred, windows, classes, fg_threshold) -> dict:
+    """Per matched detection of one frame: its NOCS record against the exact NOCS (analysis module)."""
+    ex, gt = frame.exact, frame.labels
+    rows = np.flatnonzero(np.isin(gt.type, classes))
+    match = L.match_greedy(det.bbox, gt.bbox[rows])
     out = {}
-    for fi, fid in enumerate(sd.frame_ids):
-        idx = np.flatnonzero(sd.frame_of == fi)
-        det = sd.dets[fid]
-        order = np.argsort(sd.row_of[idx])
-        idx = idx[order]
-        out[fid] = L.result_labels(det, status[idx], yaw[idx], center[idx], dims[idx], score[idx])
+    fg, nocs, ls = pred.fg_prob.numpy(), pred.nocs.numpy(), pred.log_sigma.numpy()
+    for r in np.flatnonzero(match >= 0):
+        g = int(rows[match[r]])
+        rec = A.nocs_error_record(nocs[r], fg[r], ls[r], windows[r], ex.nocs, ex.instance, g + 1, gt.dims[g],
+                                  fg_threshold)
+        if rec is not None:
+            out[int(idx[r])] = rec
     return out
 
 
-def write_variant(rows: dict[str, kitti.Labels], out_dir: Path) -> None:
-    """One KITTI result file per frame (an empty file for a frame without detections)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for fid, lab in rows.items():
-        kitti.write_label(out_dir / f"{fid}.txt", lab, with_score=True)
+def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections, split: str) -> Gathered:
+    """Correspondences of every detection of this rank's frames from each NOCS source (merged over ranks)."""
+    sec, classes, student = ctx.section, setup["classes"], setup["student"]
+    N = len(sd.frame_of)
+    g = Gathered({"student": [], "student_no_tta": [], "oracle": []}, {}, {}, {}, {}, {})
+    g.pre = {k: np.zeros(N, np.int64) for k in g.corr}
+    pictures = setup["pictures"][split]
+    lo, hi = ctx.shard.range(len(sd.frame_ids))      # this rank's block of frames (all of them unsharded)
+    for fi, fid in enumerate(tqdm(sd.frame_ids, desc=f"stage4 {split}: correspondences", disable=not ctx.progress)):
+        det = sd.dets[fid]
+        if not lo <= fi < hi or (len(det) == 0 and fid not in pictures):
+            continue
+        idx = np.flatnonzero(sd.frame_of == fi)
+        frame = ds.frame(fid)
+        K, _ = geo.split_p2(frame.calib.P2)
+        other = ~np.isin(det.type, classes)
+        if setup["want_oracle"]:
+            c, p = oracle_frame(frame, det, classes)
+            g.corr["oracle"].extend(L.subsample(x, sec.max_points) for x in c)   # bound memory early
+            g.pre["oracle"][idx] = np.where(other, OTHER_CLASS, p)
+        if student is not None and len(det):
+            for key, tta, store in (("student", sec.tta_flip, g.preds), ("student_no_tta", False, g.preds_no_tta)):
+                if key == "student_no_tta" and not sec.tta_flip:
+                    continue
+                pred, win = student_predict(student, frame.image, det.bbox, tta, ctx.device)
+                store[fid] = (pred, win)
+                g.corr[key].extend(L.subsample(x, sec.max_points)
+                                   for x in student_correspondences(pred, win, det, K, sec.fg_threshold))
+                g.pre[key][idx] = np.where(other, OTHER_CLASS, 0)
+            if frame.exact is not None and sec.analysis:
+                g.nocs_records.update(_student_nocs_records(frame, det, idx, *g.preds[fid], classes, sec.fg_threshold))
+        if fid in pictures:
+            g.nocs_pics[fid] = _nocs_picture(frame, sec, classes, g.preds.get(fid))
+    if ctx.shard.distributed:       # every rank gets all correspondences, in frame order
+        g = _merge_gathered(g, sd, ctx.shard)
+    return g
 
+
+def _nocs_picture(frame, sec, classes, pred_win):
+    if sec.nocs_source == "oracle" and frame.exact is not None:
+        g = np.isin(frame.exact.instance - 1, np.flatnonzero(np.isin(frame.labels.type, classes)))
+        return viz.nocs_to_rgb(frame.exact.nocs, g & (frame.exact.instance > 0))
+    if pred_win is not None:
+        return _paste_student_nocs(frame.image.shape[:2], *pred_win, sec.fg_threshold)
+    return None
+
+
+# ------------------------------------------------------------------------------------------ solve
 
 def _seed(cfg, name: str) -> int:
     return int(cfg.run.seed) * 1_000_003 + sum((i + 1) * ord(c) for i, c in enumerate(name))
@@ -199,10 +255,273 @@ def _solve(corrs, pre, sd: SplitDetections, sec, seed, device) -> L.SolveOutput:
     return out
 
 
-def _fused(sd: SplitDetections, sol: L.SolveOutput):
+def solve_sources(ctx: StageContext, setup: dict, g: Gathered, sd: SplitDetections, split: str) -> dict:
+    """source -> (SolveOutput, predicted IoU [N] or None). Sources: student (and student_no_tta) and/or oracle."""
+    out = {}
+    names = (["student"] + (["student_no_tta"] if ctx.section.tta_flip else [])) if setup["student"] else []
+    names += ["oracle"] if setup["want_oracle"] else []
+    for src in names:
+        seed = _seed(ctx.cfg, f"{split}/{'no_tta' if src == 'student_no_tta' else src}")
+        sol = _solve_on_main(g.corr[src], g.pre[src], sd, ctx.section, seed, ctx.device, ctx.shard)
+        iou = None
+        if src.startswith("student") and ctx.section.use_score_head:
+            preds = g.preds if src == "student" else g.preds_no_tta
+            iou = _shared_iou_scores(setup["student"], setup["jacobian_map"], preds, sd, sol, ctx.device, ctx.shard)
+        out[src] = (sol, iou)
+    return out
+
+
+def solve_metrics(sol: L.SolveOutput, k: np.ndarray) -> dict:
     ok = sol.status == L.SOLVED
-    c, d, k = L.scale_fusion(np.where(ok[:, None], sol.center, sd.base_center), sd.dims, sd.depth, sd.b)
-    return c, d, k
+    counted = sol.status != OTHER_CLASS
+    attempted = int((counted & (sol.status != L.FEW_POINTS) & (sol.status != L.NO_MATCH)).sum())
+    return {**L.status_counts(sol.status), "attempted": attempted,
+            "lm_hit_iteration_cap": int((ok & ~sol.converged).sum()),
+            "solve_seconds": round(sol.seconds, 4),
+            "detections_per_s": round(attempted / sol.seconds, 1) if sol.seconds > 0 else None,
+            "mean_points": round(float(sol.num_points[ok].mean()), 1) if ok.any() else 0.0,
+            "fusion_k_median": round(float(np.nanmedian(k[ok])), 4) if ok.any() else None}
+
+
+# ------------------------------------------------------------------------------------------ variants
+
+def base_of(sd: SplitDetections) -> V.Base:
+    return V.Base(center=sd.base_center, dims=sd.dims, yaw=sd.base_ry, score=sd.score, depth=sd.depth, b=sd.b,
+                  in_class=sd.in_class)
+
+
+def build_variants(ctx: StageContext, setup: dict, sd: SplitDetections, sols: dict, gt: A.GTMatch | None) -> dict:
+    """name -> variants.Variant, in the order they are written and tabulated."""
+    base = base_of(sd)
+    out = {"base": V.base_variant(base)}
+    src = "student" if setup["student"] is not None else "oracle"
+    for prefix, name in (("", src), ("oracle_", "oracle")):
+        if name not in sols or (prefix == "oracle_" and src == "oracle"):
+            continue
+        sol, iou = sols[name]
+        score = iou * sd.score if iou is not None else sd.score
+        what = "student NOCS" if name == "student" else "exact NOCS"
+        pnp = V.pnp_variant(base, sol, score, f"PnP box ({what}, detector size) wherever solved")
+        out[f"{prefix}pnp"] = pnp
+        out[f"{prefix}pnp_fusion"] = V.fusion_variant(base, pnp, f"{prefix}pnp + scale fusion with the detector depth")
+        if prefix == "":
+            out["base_pnp_yaw"] = V.base_pnp_yaw_variant(base, sol)
+    if "student" in sols:
+        sol, iou = sols["student"]
+        fused = out["pnp_fusion"]
+        out["pnp_fusion_no_score"] = V._take(base, fused.own, fused.center, fused.dims, fused.yaw, sd.score, fused.why,
+                                             "pnp_fusion scored by the detector score only")
+        if iou is not None and setup["calibration"] is not None:
+            exp_iou = A.expected_detector_iou(setup["calibration"], sd.depth)
+            out["hybrid_iou"] = V.hybrid_variant(base, fused, iou, exp_iou, setup["calibration"]["split"])
+    if "student_no_tta" in sols:
+        sol, iou = sols["student_no_tta"]
+        p = V.pnp_variant(base, sol, iou * sd.score if iou is not None else sd.score, "")
+        out["pnp_fusion_no_tta"] = V.fusion_variant(base, p, "pnp_fusion without flip test-time augmentation")
+    if gt is not None and gt.matched.any():
+        fused = out["pnp_fusion"]
+        true_iou = A.box_errors(fused.center, fused.dims, fused.yaw, gt)["iou3d"]
+        out.update(V.swap_variants(base, out["pnp"], fused, gt, np.nan_to_num(true_iou)))
+    return out
+
+
+def variant_rows(sd: SplitDetections, own, yaw, center, dims, score) -> dict[str, kitti.Labels]:
+    """Result rows per frame from flat per-detection arrays (rows without ``own`` keep the detector's box)."""
+    out = {}
+    for fi, fid in enumerate(sd.frame_ids):
+        idx = np.flatnonzero(sd.frame_of == fi)
+        out[fid] = L.result_labels(sd.dets[fid], own[idx], yaw[idx], center[idx], dims[idx], score[idx])
+    return out
+
+
+def write_variant(rows: dict[str, kitti.Labels], out_dir: Path) -> None:
+    """One KITTI result file per frame (an empty file for a frame without detections)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for fid, lab in rows.items():
+        kitti.write_label(out_dir / f"{fid}.txt", lab, with_score=True)
+
+
+def write_and_evaluate(ctx: StageContext, sd: SplitDetections, variants: dict, split: str, primary: str) -> dict:
+    """Write every variant's result files, evaluate each; name -> JSON (AP tables + counts + description)."""
+    from neurocs.evaluation import evaluate_dirs, plot_pr_curves
+    work, label_dir = ctx.work_dir, ctx.data.root / "training" / "label_2"
+    out, results = {}, {}
+    for name, v in variants.items():
+        vdir = work / "variants" / name / split / "data"
+        rows = variant_rows(sd, v.own, v.yaw, v.center, v.dims, v.score)
+        write_variant(rows, vdir)
+        if name == primary:
+            write_variant(rows, work / "results" / split / "data")
+        results[name] = evaluate_dirs(label_dir, vdir, frame_ids=sd.frame_ids, protocol=ctx.section.eval_protocol)
+        out[name] = {**results[name].to_json(), "counts": V.counts(v, sd.in_class), "description": v.description,
+                     "oracle": v.oracle}
+    plot_pr_curves(results[primary], work / f"pr_{split}.png")
+    return out
+
+
+# ------------------------------------------------------------------------------------------ analysis
+
+def detector_calibration(ctx: StageContext, split: str) -> dict | None:
+    """The detector's mean 3D IoU of its true positives per depth bin on ``split`` (hybrid_iou's rule)."""
+    classes = tuple(ctx.cfg.dataset.classes)
+    try:
+        ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
+    except Exception as e:       # noqa: BLE001 -- a missing calibration split disables the variant, loudly
+        warnings.warn(f"stage4: hybrid_iou disabled: calibration split {split!r} cannot be read ({e})")
+        return None
+    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
+    sd = read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
+    gt = A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
+                       _gt_labels(ds), classes, L.MATCH_IOU)
+    e = A.box_errors(sd.base_center, sd.dims, sd.base_ry, gt)
+    prof = A.detector_iou_profile(sd.depth[gt.matched], e["iou3d"][gt.matched])
+    prof["split"] = split
+    return prof
+
+
+def _gt_labels(ds: KittiDataset) -> dict:
+    return {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in ds.frame_ids}
+
+
+ANALYSED = ("base", "pnp", "pnp_fusion", "hybrid_iou", "base_pnp_yaw")
+
+
+def error_analysis(ctx: StageContext, sd: SplitDetections, variants: dict, gt: A.GTMatch, g: Gathered,
+                   sols: dict, split: str) -> dict:
+    """analysis.json's entry of a split, and its PNGs under analysis/."""
+    errs = {n: A.box_errors(v.center, v.dims, v.yaw, gt) for n, v in variants.items() if n in ANALYSED}
+    out = {"matched": int(gt.matched.sum()), "detections": int(sd.in_class.sum()),
+           "variants": {n: A.summarize_errors(e, gt) for n, e in errs.items()}}
+    if g.nocs_records:
+        idx = np.asarray(sorted(g.nocs_records), np.int64)
+        out["student_nocs"] = A.summarize_nocs(np.stack([g.nocs_records[i] for i in idx]), gt, idx)
+    adir = ctx.work_dir / "analysis"
+    adir.mkdir(parents=True, exist_ok=True)
+    for key, edges, label in (("depth_rel", np.linspace(-0.3, 0.3, 31), "(z - z_gt) / z_gt"),
+                              ("lateral", np.linspace(-1.5, 1.5, 31), "x - x_gt (m)"),
+                              ("yaw_err", np.linspace(0, 180, 37), "|yaw error| (deg)"),
+                              ("iou3d", np.linspace(0, 1, 21), "3D IoU with GT")):
+        pic = A.histogram_png({n: e[key] for n, e in errs.items()}, edges, f"{split}: {key} of matched detections", label)
+        kitti.write_png(adir / f"{split}_{key}.png", pic)
+    if "student_nocs" in out:
+        kitti.write_png(adir / f"{split}_nocs_reliability.png",
+                        A.reliability_png(out["student_nocs"]["reliability"], f"{split}: |NOCS error| vs sigma"))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ run
+
+def _table(split: str, results: dict) -> str:
+    head = (f"{split}: AP40 @ IoU 0.7          3D  E / M / H             BEV  E / M / H          "
+            f"PnP box / detector box")
+    lines = [head]
+    for name, r in results.items():
+        a = r["AP40"]
+        f = lambda m: " / ".join(f"{a[m][d]:6.2f}" if a[m][d] is not None else "   nan"
+                                  for d in ("easy", "moderate", "hard"))
+        c = r.get("counts", {})
+        lines.append(f"  {name:<22}  {f('3d')}    {f('bev')}    {c.get('pnp', 0):5d} / {c.get('detector', 0):5d}"
+                     + ("   (oracle)" if r.get("oracle") else ""))
+    return "\n".join(lines)
+
+
+def _setup(ctx: StageContext) -> dict:
+    sec, cfg = ctx.section, ctx.cfg
+    if not sec.splits:
+        raise PipelineError("stage4.splits is empty")
+    if sec.nocs_source not in ("student", "oracle"):
+        raise PipelineError(f"stage4.nocs_source = {sec.nocs_source!r}: use student or oracle")
+    if sec.nocs_source == "oracle" and not ctx.data.synthetic:
+        raise PipelineError("stage4.nocs_source = oracle needs the synthetic world (exact NOCS); this dataset is real KITTI")
+    if ctx.shard.distributed and not ctx.shard.group:
+        raise PipelineError("stage4 shards need a process group (the score head runs at the PnP solution of all "
+                            "detections): run it under torchrun, e.g. neurocs-pipeline run --stages 4 --nproc N, or "
+                            "several nodes with --nnodes / --print-command")
+    setup = {"classes": tuple(cfg.dataset.classes), "student": None, "jacobian_map": None,
+             "want_oracle": ctx.data.synthetic and (sec.nocs_source == "oracle" or sec.oracle_reference),
+             "pictures": {}, "calibration": None}
+    if sec.nocs_source == "student":
+        from stage3_student.model import jacobian_map, load_student
+        setup["student"] = load_student(ctx.inputs["stage3_student"] / "model.pt", ctx.device).eval()
+        setup["jacobian_map"] = jacobian_map
+        if sec.use_score_head and sec.hybrid_calibration_split:
+            setup["calibration"] = detector_calibration(ctx, sec.hybrid_calibration_split)
+    return setup
+
+
+def localize_split(ctx: StageContext, setup: dict, split: str) -> tuple[dict, dict | None, dict | None]:
+    """One split: gather, solve, build variants; rank 0 writes, evaluates, analyses and draws.
+    Returns (metrics, eval JSON or None off rank 0, analysis or None)."""
+    t0 = time.perf_counter()
+    sec, classes = ctx.section, setup["classes"]
+    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
+    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
+    sd = read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
+    setup["pictures"][split] = set(pick_pictures(sd, sec.pictures))
+    g = gather(ctx, setup, ds, sd, split)
+    gather_s = time.perf_counter() - t0
+    sols = solve_sources(ctx, setup, g, sd, split)
+    has_labels = (ds.train_dir / "label_2").is_dir()
+    gt = A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
+                       _gt_labels(ds), classes, L.MATCH_IOU) if has_labels and sec.analysis else None
+    variants = build_variants(ctx, setup, sd, sols, gt)
+    m = {"detections": int(len(sd.frame_of)), "dropped_invalid": len(sd.dropped), "frames": len(sd.frame_ids),
+         "missing_result_files": sd.missing_files, "gather_seconds": round(gather_s, 3)}
+    for src, (sol, _) in sols.items():
+        name = {"student": "", "oracle": "" if setup["student"] is None else "oracle_", "student_no_tta": "no_tta_"}[src]
+        pv = variants.get(f"{name}pnp_fusion") if src != "student_no_tta" else variants.get("pnp_fusion_no_tta")
+        m[f"{name}solve"] = solve_metrics(sol, pv.extra.get("k", np.full(len(sol.status), np.nan)))
+    if not ctx.shard.is_main:
+        return m, None, None
+    primary = sec.primary if sec.primary else ("pnp_fusion" if sec.fusion else "pnp")
+    if primary not in variants:
+        raise PipelineError(f"stage4.primary = {primary!r} is not a variant of this run ({', '.join(variants)})")
+    ev = write_and_evaluate(ctx, sd, variants, split, primary)
+    m["AP40"] = {n: {"3d_moderate": r["AP40"]["3d"]["moderate"], "bev_moderate": r["AP40"]["bev"]["moderate"]}
+                 for n, r in ev.items()}
+    m["counts"] = {n: r["counts"] for n, r in ev.items()}
+    an = error_analysis(ctx, sd, variants, gt, g, sols, split) if gt is not None else None
+    draw_pictures(ctx, setup, ds, sd, variants[primary], g.nocs_pics, split, primary)
+    m["seconds"] = round(time.perf_counter() - t0, 3)
+    return m, ev, an
+
+
+def draw_pictures(ctx, setup, ds, sd: SplitDetections, v: V.Variant, nocs_pics: dict, split: str, primary: str):
+    for fid in sorted(setup["pictures"][split]):
+        frame = ds.frame(fid)
+        idx = np.flatnonzero(sd.frame_of == sd.frame_ids.index(fid))
+        rows = L.result_labels(sd.dets[fid], v.own[idx], v.yaw[idx], v.center[idx], v.dims[idx], v.score[idx])
+        pic = draw_frame(frame, sd.dets[fid], rows, v.own[idx], nocs_pics.get(fid), setup["classes"],
+                         f"{split} {fid}  {primary} ({ctx.section.nocs_source})")
+        kitti.write_png(ctx.work_dir / "pictures" / f"{split}_{fid}.png", pic)
+
+
+def run(ctx: StageContext) -> dict:
+    sec = ctx.section
+    setup = _setup(ctx)
+    metrics = {"primary": sec.primary or ("pnp_fusion" if sec.fusion else "pnp"), "nocs_source": sec.nocs_source}
+    if setup["calibration"] is not None:
+        metrics["hybrid_calibration"] = setup["calibration"]
+    all_eval, analysis, tables = {}, {}, []
+    for split in sec.splits:
+        m, ev, an = localize_split(ctx, setup, split)
+        metrics[split] = m
+        if ev is not None:
+            all_eval[split] = ev
+            tables.append(_table(split, ev))
+        if an is not None:
+            analysis[split] = an
+    if not ctx.shard.is_main:
+        return {"rank": ctx.shard.index}
+    if ctx.shard.distributed:
+        metrics["processes"] = ctx.shard.count
+    (ctx.work_dir / "eval.json").write_text(json.dumps(all_eval, indent=1))
+    if analysis:
+        (ctx.work_dir / "analysis.json").write_text(json.dumps(analysis, indent=1))
+    table = "\n\n".join(tables)
+    (ctx.work_dir / "eval_table.txt").write_text(table + "\n")
+    print(table, file=sys.stderr)
+    return metrics
 
 
 # ------------------------------------------------------------------------------------------ pictures
@@ -239,174 +558,6 @@ def pick_pictures(sd: SplitDetections, n: int) -> list[str]:
     idx = np.unique(np.round(np.linspace(0, len(with_det) - 1, min(n, len(with_det)))).astype(int))
     return [with_det[i] for i in idx]
 
-
-# ------------------------------------------------------------------------------------------ run
-
-def _table(split: str, results: dict) -> str:
-    head = f"{split}: AP40 @ IoU 0.7          3D  E / M / H             BEV  E / M / H"
-    lines = [head]
-    for name, r in results.items():
-        a = r["AP40"]
-        f = lambda m: " / ".join(f"{a[m][d]:6.2f}" if a[m][d] is not None else "   nan"
-                                  for d in ("easy", "moderate", "hard"))
-        lines.append(f"  {name:<22}  {f('3d')}    {f('bev')}")
-    return "\n".join(lines)
-
-
-def run(ctx: StageContext) -> dict:
-    from neurocs.evaluation import evaluate_dirs, plot_pr_curves
-    sec, cfg = ctx.section, ctx.cfg
-    if not sec.splits:
-        raise PipelineError("stage4.splits is empty")
-    if sec.nocs_source not in ("student", "oracle"):
-        raise PipelineError(f"stage4.nocs_source = {sec.nocs_source!r}: use student or oracle")
-    if sec.nocs_source == "oracle" and not ctx.data.synthetic:
-        raise PipelineError("stage4.nocs_source = oracle needs the synthetic world (exact NOCS); this dataset is real KITTI")
-    classes = tuple(cfg.dataset.classes)
-    use_student = sec.nocs_source == "student"
-    want_oracle = ctx.data.synthetic and (sec.nocs_source == "oracle" or sec.oracle_reference)
-    student = None
-    if use_student:
-        from stage3_student.model import jacobian_map, load_student
-        student = load_student(ctx.inputs["stage3_student"] / "model.pt", ctx.device)
-        student.eval()
-    primary = "pnp_fusion" if sec.fusion else "pnp"
-    work = ctx.work_dir
-    shard = ctx.shard
-    if shard.distributed and not shard.group:
-        raise PipelineError("stage4 shards need a process group (the score head runs at the PnP solution of all "
-                            "detections): run it under torchrun, e.g. neurocs-pipeline run --stages 4 --nproc N, or "
-                            "several nodes with --nnodes / --print-command")
-    label_dir = ctx.data.root / "training" / "label_2"
-    all_eval, metrics, tables = {}, {"primary": primary, "nocs_source": sec.nocs_source}, []
-    for split in sec.splits:
-        t_split = time.perf_counter()
-        ds = KittiDataset(ctx.data.root, split, cfg.dataset, load_lidar=False, load_depth=False)
-        calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
-        sd = read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
-        N = len(sd.frame_of)
-        corr = {"student": [], "student_no_tta": [], "oracle": []}
-        pre = {k: np.zeros(N, np.int64) for k in corr}
-        preds: dict[str, tuple] = {}          # frame id -> (student prediction, windows)
-        preds_no_tta: dict[str, tuple] = {}
-        pictures = set(pick_pictures(sd, sec.pictures))
-        nocs_pics: dict[str, np.ndarray] = {}
-        t_gather = time.perf_counter()
-        lo, hi = shard.range(len(sd.frame_ids))      # this rank's block of frames (all of them unsharded)
-        for fi, fid in enumerate(tqdm(sd.frame_ids, desc=f"stage4 {split}: correspondences", disable=not ctx.progress)):
-            if not lo <= fi < hi:
-                continue
-            det = sd.dets[fid]
-            idx = np.flatnonzero(sd.frame_of == fi)
-            if len(det) == 0 and fid not in pictures:
-                continue
-            frame = ds.frame(fid)
-            K, _ = geo.split_p2(frame.calib.P2)
-            other = ~np.isin(det.type, classes)
-            if want_oracle:
-                c, p = oracle_frame(frame, det, classes)
-                corr["oracle"].extend(L.subsample(x, sec.max_points) for x in c)   # bound memory early
-                pre["oracle"][idx] = np.where(other, OTHER_CLASS, p)
-            if use_student and len(det):
-                pred, win = student_predict(student, frame.image, det.bbox, sec.tta_flip, ctx.device)
-                preds[fid] = (pred, win)
-                corr["student"].extend(L.subsample(x, sec.max_points)
-                                       for x in student_correspondences(pred, win, det, K, sec.fg_threshold))
-                pre["student"][idx] = np.where(other, OTHER_CLASS, 0)
-                if sec.tta_flip:
-                    pred2, win2 = student_predict(student, frame.image, det.bbox, False, ctx.device)
-                    preds_no_tta[fid] = (pred2, win2)
-                    corr["student_no_tta"].extend(L.subsample(x, sec.max_points) for x in
-                                                  student_correspondences(pred2, win2, det, K, sec.fg_threshold))
-                    pre["student_no_tta"][idx] = pre["student"][idx]
-            if fid in pictures:
-                if sec.nocs_source == "oracle" and frame.exact is not None:
-                    g = np.isin(frame.exact.instance - 1, np.flatnonzero(np.isin(frame.labels.type, classes)))
-                    nocs_pics[fid] = viz.nocs_to_rgb(frame.exact.nocs, g & (frame.exact.instance > 0))
-                elif use_student and fid in preds:
-                    nocs_pics[fid] = _paste_student_nocs(frame.image.shape[:2], *preds[fid], sec.fg_threshold)
-        gather_s = time.perf_counter() - t_gather
-        if shard.distributed:       # every rank gets all correspondences, in frame order
-            corr, pre, nocs_pics = _merge_gathered(corr, pre, nocs_pics, sd, shard)
-
-        # ---- solve
-        variants: dict[str, dict[str, kitti.Labels]] = {}
-        base_status = np.full(N, L.NO_MATCH, np.int64)
-        variants["base"] = variant_rows(sd, base_status, sd.base_ry, sd.base_center, sd.dims, sd.score)
-        sources = [("", "student" if use_student else "oracle")]
-        if use_student and want_oracle:
-            sources.append(("oracle_", "oracle"))
-        split_metrics: dict = {"detections": int(N), "dropped_invalid": len(sd.dropped),
-                               "frames": len(sd.frame_ids), "missing_result_files": sd.missing_files,
-                               "gather_seconds": round(gather_s, 3)}
-        primary_sol = None
-        for prefix, src in sources:
-            sol = _solve_on_main(corr[src], pre[src], sd, sec, _seed(cfg, f"{split}/{src}"), ctx.device, shard)
-            ok = sol.status == L.SOLVED
-            score = sd.score.copy()
-            if src == "student" and sec.use_score_head:
-                score = _shared_iou_scores(student, jacobian_map, preds, sd, sol, ctx.device, shard) * sd.score
-            variants[f"{prefix}pnp"] = variant_rows(sd, sol.status, sol.yaw, sol.center, sd.dims, score)
-            fc, fd, k = _fused(sd, sol)
-            variants[f"{prefix}pnp_fusion"] = variant_rows(sd, sol.status, sol.yaw, fc, fd, score)
-            if src == "student":
-                variants["pnp_fusion_no_score"] = variant_rows(sd, sol.status, sol.yaw, fc, fd, sd.score)
-            attempted = int(((sol.status == L.SOLVED) | (sol.status == L.NOT_CONVERGED) |
-                             (sol.status == L.NON_FINITE) | (sol.status == L.BEHIND_CAMERA)).sum())
-            counted = sol.status != OTHER_CLASS
-            split_metrics[f"{prefix}solve"] = {
-                **L.status_counts(sol.status[counted]), "attempted": attempted,
-                "solve_seconds": round(sol.seconds, 4),
-                "detections_per_s": round(attempted / sol.seconds, 1) if sol.seconds > 0 else None,
-                "mean_points": round(float(sol.num_points[ok].mean()), 1) if ok.any() else 0.0,
-                "fusion_k_median": round(float(np.median(k[ok])), 4) if ok.any() else None}
-            if prefix == "":
-                primary_sol = sol
-        if use_student and sec.tta_flip:
-            sol = _solve_on_main(corr["student_no_tta"], pre["student_no_tta"], sd, sec, _seed(cfg, f"{split}/no_tta"),
-                                 ctx.device, shard)
-            score = (_shared_iou_scores(student, jacobian_map, preds_no_tta, sd, sol, ctx.device, shard) * sd.score
-                     if sec.use_score_head else sd.score.copy())
-            fc, fd, _ = _fused(sd, sol)
-            variants["pnp_fusion_no_tta"] = variant_rows(sd, sol.status, sol.yaw, fc, fd, score)
-        if not shard.is_main:
-            continue                # rank 0 alone writes, evaluates and draws
-
-        # ---- write, evaluate
-        split_eval = {}
-        for name, rows in variants.items():
-            vdir = work / "variants" / name / split / "data"
-            write_variant(rows, vdir)
-            split_eval[name] = evaluate_dirs(label_dir, vdir, frame_ids=sd.frame_ids, protocol=sec.eval_protocol)
-        write_variant(variants[primary], work / "results" / split / "data")
-        plot_pr_curves(split_eval[primary], work / f"pr_{split}.png")
-        all_eval[split] = {n: r.to_json() for n, r in split_eval.items()}
-        tables.append(_table(split, all_eval[split]))
-        split_metrics["AP40"] = {n: {"3d_moderate": r["AP40"]["3d"]["moderate"], "bev_moderate": r["AP40"]["bev"]["moderate"]}
-                                 for n, r in all_eval[split].items()}
-
-        # ---- pictures
-        for fid in sorted(pictures):
-            frame = ds.frame(fid)
-            fi = sd.frame_ids.index(fid)
-            idx = np.flatnonzero(sd.frame_of == fi)
-            idx = idx[np.argsort(sd.row_of[idx])]
-            rows = variants[primary][fid]
-            ok = primary_sol.status[idx] == L.SOLVED if len(idx) else np.zeros(0, bool)
-            pic = draw_frame(frame, sd.dets[fid], rows, ok, nocs_pics.get(fid), classes,
-                             f"{split} {fid}  {primary} ({sec.nocs_source})")
-            kitti.write_png(work / "pictures" / f"{split}_{fid}.png", pic)
-        split_metrics["seconds"] = round(time.perf_counter() - t_split, 3)
-        metrics[split] = split_metrics
-    if not shard.is_main:
-        return {"rank": shard.index}
-    if shard.distributed:
-        metrics["processes"] = shard.count
-    (work / "eval.json").write_text(json.dumps(all_eval, indent=1))
-    table = "\n\n".join(tables)
-    (work / "eval_table.txt").write_text(table + "\n")
-    print(table, file=sys.stderr)
-    return metrics
 
 
 def _paste_student_nocs(shape, pred, windows, fg_threshold: float) -> np.ndarray:
@@ -457,24 +608,26 @@ def _iou_scores(student, jacobian_map, preds, sd: SplitDetections, sol: L.SolveO
     return out
 
 
-def _merge_gathered(corr: dict, pre: dict, nocs_pics: dict, sd: SplitDetections, shard: D.Shard):
+def _merge_gathered(g: Gathered, sd: SplitDetections, shard: D.Shard) -> Gathered:
     """All ranks' correspondences (each rank gathered a contiguous block of frames, so concatenating in rank
-    order restores the frame order), pre-statuses (from the owner of each detection) and NOCS pictures."""
-    parts = D.all_gather_object((corr, pre, nocs_pics), shard)
+    order restores the frame order), pre-statuses (from the owner of each detection), NOCS pictures and
+    NOCS records. Student predictions stay on their rank (the score head runs there)."""
+    parts = D.all_gather_object((g.corr, g.pre, g.nocs_pics, g.nocs_records), shard)
     nf = len(sd.frame_ids)
-    out_corr = {k: [c for p in parts for c in p[0][k]] for k in corr}
-    out_pre = {}
-    for k in pre:
-        arr = np.zeros_like(pre[k])
+    corr = {k: [c for p in parts for c in p[0][k]] for k in g.corr}
+    pre = {}
+    for k in g.pre:
+        arr = np.zeros_like(g.pre[k])
         for r, p in enumerate(parts):
             a, b = D.shard_range(nf, r, shard.count)
             own = (sd.frame_of >= a) & (sd.frame_of < b)
             arr[own] = p[1][k][own]
-        out_pre[k] = arr
-    pics = {}
+        pre[k] = arr
+    pics, recs = {}, {}
     for p in parts:
         pics.update(p[2])
-    return out_corr, out_pre, pics
+        recs.update(p[3])
+    return Gathered(corr, pre, g.preds, g.preds_no_tta, pics, recs)
 
 
 def _solve_on_main(corrs, pre, sd: SplitDetections, sec, seed, device, shard: D.Shard) -> L.SolveOutput:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 import torch
@@ -28,9 +29,23 @@ MIN_POINTS = 8          # a detection with fewer correspondences is not solved (
 MIN_DEPTH = 0.5         # metres; a solved centre with t_z below this is "behind the camera" (unsolved)
 MATCH_IOU = 0.5         # oracle: 2D IoU needed to match a detection to a GT row
 
-# Why a detection kept its base box (0 = solved).
-UNSOLVED_REASONS = {1: "no_match", 2: "few_points", 3: "not_converged", 4: "non_finite", 5: "behind_camera"}
-SOLVED, NO_MATCH, FEW_POINTS, NOT_CONVERGED, NON_FINITE, BEHIND_CAMERA = 0, 1, 2, 3, 4, 5
+
+class Status(IntEnum):
+    """Outcome of one detection's PnP. Only SOLVED gives a PnP box; every other value is a *true* failure
+    (there is no PnP box to use), and the detection keeps the detector's row in every PnP variant. An LM
+    that stops at its iteration cap is SOLVED: it only accepts cost-decreasing steps, so it returns its
+    best iterate (whether it met its tolerance is kept apart, as ``SolveOutput.converged``)."""
+    SOLVED = 0
+    NO_MATCH = 1        # oracle source: no GT row of the category overlaps the detection (no exact NOCS)
+    FEW_POINTS = 2      # fewer than MIN_POINTS correspondences (e.g. no foreground in the crop)
+    NON_FINITE = 4      # the solution is not finite
+    BEHIND_CAMERA = 5   # t_z < MIN_DEPTH
+    OTHER_CLASS = 6     # a detection of a class we do not localize: passed through untouched, not counted
+
+
+SOLVED, NO_MATCH, FEW_POINTS = Status.SOLVED, Status.NO_MATCH, Status.FEW_POINTS
+NON_FINITE, BEHIND_CAMERA, OTHER_CLASS = Status.NON_FINITE, Status.BEHIND_CAMERA, Status.OTHER_CLASS
+FAILURES = (NO_MATCH, FEW_POINTS, NON_FINITE, BEHIND_CAMERA)
 
 
 @dataclass
@@ -55,9 +70,18 @@ class SolveOutput:
     yaw: np.ndarray      # [N] radians (NaN where not attempted)
     center: np.ndarray   # [N, 3] box centre, camera frame (NaN where not attempted)
     cost: np.ndarray     # [N] robust cost
-    status: np.ndarray   # [N] int: SOLVED or an UNSOLVED_REASONS key
+    status: np.ndarray   # [N] int: a Status value
     num_points: np.ndarray  # [N] correspondences used (after subsampling)
     seconds: float       # wall time of the solver calls
+    converged: np.ndarray | None = None   # [N] bool: the LM met its tolerance (diagnostic only)
+    covariance: np.ndarray | None = None  # [N, 4, 4] (J^T W J)^-1 of (yaw, tx, ty, tz); NaN where singular
+
+    def __post_init__(self):
+        N = len(self.status)
+        if self.converged is None:
+            self.converged = np.zeros(N, bool)
+        if self.covariance is None:
+            self.covariance = np.full((N, 4, 4), np.nan)
 
 
 # ------------------------------------------------------------------------------------------ matching
@@ -170,15 +194,17 @@ def solve_batched(corrs: list[Correspondences], b: np.ndarray, *, max_points: in
     """Solve every detection's PnP in batches (padding + mask), in a fixed order with one seeded generator.
 
     corrs: N correspondence sets (already gathered); b [N, 3] camera-2 offsets. Detections with fewer than
-    MIN_POINTS points are not attempted (status FEW_POINTS); a solution that did not converge, is not
-    finite or lies behind the camera (t_z < MIN_DEPTH) gets that status. Sets larger than ``max_points``
-    are subsampled with :func:`subsample`."""
+    MIN_POINTS points are not attempted (status FEW_POINTS); a solution that is not finite or lies behind
+    the camera (t_z < MIN_DEPTH) gets that status; every other one is SOLVED, whether or not the LM met
+    its tolerance (``converged``). Sets larger than ``max_points`` are subsampled with :func:`subsample`."""
     N = len(corrs)
     b = np.asarray(b, np.float64).reshape(N, 3)
     yaw = np.full(N, np.nan)
     center = np.full((N, 3), np.nan)
     cost = np.full(N, np.nan)
-    status = np.full(N, FEW_POINTS, np.int64)
+    status = np.full(N, int(FEW_POINTS), np.int64)
+    converged = np.zeros(N, bool)
+    covariance = np.full((N, 4, 4), np.nan)
     npts = np.array([min(len(c), max_points) for c in corrs], np.int64)
     todo = np.flatnonzero(npts >= MIN_POINTS)
     dev = torch.device(device)
@@ -198,13 +224,15 @@ def solve_batched(corrs: list[Correspondences], b: np.ndarray, *, max_points: in
         seconds += time.perf_counter() - t0
         y = res.yaw.double().cpu().numpy()
         t = res.t.double().cpu().numpy()
-        conv = res.converged.cpu().numpy()
+        converged[idx] = res.converged.cpu().numpy()
+        covariance[idx] = res.covariance.double().cpu().numpy()
         yaw[idx], center[idx], cost[idx] = y, t, res.cost.double().cpu().numpy()
         finite = np.isfinite(y) & np.isfinite(t).all(1)
-        st = np.where(~finite, NON_FINITE,
-                      np.where(~conv, NOT_CONVERGED, np.where(t[:, 2] < MIN_DEPTH, BEHIND_CAMERA, SOLVED)))
+        with np.errstate(invalid="ignore"):
+            st = np.where(~finite, int(NON_FINITE), np.where(t[:, 2] < MIN_DEPTH, int(BEHIND_CAMERA), int(SOLVED)))
         status[idx] = st
-    return SolveOutput(yaw=yaw, center=center, cost=cost, status=status, num_points=npts, seconds=seconds)
+    return SolveOutput(yaw=yaw, center=center, cost=cost, status=status, num_points=npts, seconds=seconds,
+                       converged=converged, covariance=covariance)
 
 
 # ------------------------------------------------------------------------------------------ fusion
@@ -226,15 +254,18 @@ def scale_fusion(center: np.ndarray, dims_hwl: np.ndarray, depth: np.ndarray, b:
 
 # ------------------------------------------------------------------------------------------ results
 
-def result_labels(det: kitti.Labels, status: np.ndarray, yaw: np.ndarray, center: np.ndarray,
+def result_labels(det: kitti.Labels, own: np.ndarray, yaw: np.ndarray, center: np.ndarray,
                   dims_hwl: np.ndarray, score: np.ndarray) -> kitti.Labels:
-    """Result rows of one frame: solved detections get (h w l, bottom-centre location from the centre,
-    ry = yaw, alpha from ry and the location, score); unsolved ones keep the detector's row unchanged.
-    The 2D box, type, truncation and occlusion are always the detector's.
+    """Result rows of one frame: rows with ``own`` get the given box (h w l, bottom-centre location from
+    the centre, ry = yaw, alpha from ry and the location); the others keep the detector's box unchanged.
+    Every row gets ``score`` (pass the detector's score to keep it). The 2D box, type, truncation and
+    occlusion are always the detector's.
 
-    det: the detector's D rows; status [D]; yaw [D]; center [D, 3]; dims_hwl [D, 3]; score [D]."""
+    det: the detector's D rows; own [D] bool (or a Status array: SOLVED = own); yaw [D]; center [D, 3];
+    dims_hwl [D, 3]; score [D]."""
     out = det.subset(np.arange(len(det)))
-    ok = np.asarray(status) == SOLVED
+    own = np.asarray(own)
+    ok = own if own.dtype == bool else own == SOLVED
     if ok.any():
         dims = np.asarray(dims_hwl, np.float64)[ok]
         loc = geo.center_to_bottom_center(np.asarray(center, np.float64)[ok], dims)
@@ -243,14 +274,16 @@ def result_labels(det: kitti.Labels, status: np.ndarray, yaw: np.ndarray, center
         out.loc[ok] = loc
         out.ry[ok] = ry
         out.alpha[ok] = geo.alpha_from_ry(ry, loc[:, 0], loc[:, 2])
-        out.score[ok] = np.asarray(score, np.float64)[ok]
+    if len(det):
+        out.score[:] = np.asarray(score, np.float64)
     return out
 
 
 def status_counts(status: np.ndarray) -> dict:
-    """{"solved": n, "unsolved": n, "no_match": n, ...} of a status array."""
+    """{"solved": n, "unsolved": n, "no_match": n, ...} of a status array (OTHER_CLASS rows excluded)."""
     status = np.asarray(status)
+    status = status[status != OTHER_CLASS]
     out = {"solved": int((status == SOLVED).sum()), "unsolved": int((status != SOLVED).sum())}
-    for k, name in UNSOLVED_REASONS.items():
-        out[name] = int((status == k).sum())
+    for k in FAILURES:
+        out[k.name.lower()] = int((status == k).sum())
     return out

@@ -252,7 +252,7 @@ def test_result_files_columns_empty_frame_and_unsolved_keep_base(tmp_path):
     status = np.array([L.SOLVED, L.FEW_POINTS, L.SOLVED])
     yaw = np.array([1.0, np.nan, -2.0])
     ctr = np.array([[-2.9, 0.9, 12.5], [np.nan] * 3, [5.1, 0.8, 39.0]])
-    rows = D.variant_rows(sd, status, yaw, ctr, sd.dims, np.array([0.5, 0.4, 0.3]))
+    rows = D.variant_rows(sd, status, yaw, ctr, sd.dims, np.array([0.5, 0.8, 0.3]))   # row 1: the detector's score
     out = tmp_path / "res"
     D.write_variant(rows, out)
     assert sorted(p.name for p in out.iterdir()) == ["000000.txt", "000001.txt", "000002.txt"]
@@ -267,8 +267,9 @@ def test_result_files_columns_empty_frame_and_unsolved_keep_base(tmp_path):
     np.testing.assert_allclose(back.bbox, dets.bbox)
     # unsolved row 1 keeps the detector's row exactly
     assert lines[1] == kitti.format_label_rows(dets.subset([1]), True).strip()
-    counts = L.status_counts(status)
-    assert counts["solved"] == 2 and counts["unsolved"] == 1 and counts["few_points"] == 1
+    counts = L.status_counts(np.array([L.SOLVED, L.FEW_POINTS, L.SOLVED, L.OTHER_CLASS, L.NON_FINITE]))
+    assert counts == {"solved": 2, "unsolved": 2, "no_match": 0, "few_points": 1, "non_finite": 1,
+                      "behind_camera": 0}
 
 
 def test_solve_batched_flags_unsolvable(hand_frame):
@@ -344,7 +345,9 @@ def test_end_to_end_oracle_beats_base(tiny_world, tmp_path, capsys):
     assert D.STAGE.inputs(cfg) == ()
     m = D.run(ctx)
     ev = json.loads((work / "eval.json").read_text())["val"]
-    assert set(ev) == {"base", "pnp", "pnp_fusion"}
+    assert set(ev) == {"base", "pnp", "pnp_fusion", "base_pnp_yaw", "swap_true_depth", "swap_true_yaw",
+                       "swap_true_score", "swap_base_true_depth"}
+    assert [ev[n]["oracle"] for n in ("base", "pnp", "swap_true_yaw")] == [False, False, True]
     base3d = ev["base"]["AP40"]["3d"]["moderate"]
     pnp3d = ev["pnp"]["AP40"]["3d"]["moderate"]
     fus3d = ev["pnp_fusion"]["AP40"]["3d"]["moderate"]
@@ -356,8 +359,22 @@ def test_end_to_end_oracle_beats_base(tiny_world, tmp_path, capsys):
     res = sorted(p.stem for p in (work / "results" / "val" / "data").glob("*.txt"))
     assert res == sorted(ids)
     s = m["val"]["solve"]
-    assert s["solved"] + s["unsolved"] == m["val"]["detections"] and s["solved"] > 0
+    assert s["solved"] > 0
+    # counts: the rows whose box differs from the detector's, read back from the files, are the PnP boxes
+    changed, kept = _changed_rows(tiny_world / "detections/val", work / "variants/pnp/val/data", ids)
+    c = ev["pnp"]["counts"]
+    assert (c["pnp"], c["detector"]) == (changed, kept) == (s["solved"], s["unsolved"])
+    assert sum(c["detector_why"].values()) == c["detector"]
+    b = ev["base"]["counts"]
+    assert (b["pnp"], b["detector"]) == (0, c["detections"])
+    # the GT-yaw swap carries the GT yaw on every matched, solved detection
+    an = json.loads((work / "analysis.json").read_text())["val"]
+    assert an["matched"] > 0 and an["variants"]["pnp"]["all"]["n"] > 0
+    assert an["variants"]["pnp"]["all"]["yaw_err_deg_median"] < an["variants"]["base"]["all"]["yaw_err_deg_median"]
+    _assert_gt_yaw(tiny_world, work / "variants/swap_true_yaw/val/data", ids)
+    assert ev["swap_true_score"]["AP40"]["3d"]["moderate"] >= ev["pnp_fusion"]["AP40"]["3d"]["moderate"] - 1e-6
     assert (work / "pr_val.png").exists() and len(list((work / "pictures").glob("*.png"))) == 1
+    assert {p.name for p in (work / "analysis").glob("*.png")} >= {"val_depth_rel.png", "val_iou3d.png"}
     # the primary results are the fused variant, byte for byte
     for fid in ids:
         assert (work / "results/val/data" / f"{fid}.txt").read_text() == \
@@ -367,6 +384,32 @@ def test_end_to_end_oracle_beats_base(tiny_world, tmp_path, capsys):
         a = kitti.read_label(tiny_world / "detections/val" / f"{fid}.txt", result=True)
         b = kitti.read_label(work / "variants/base/val/data" / f"{fid}.txt", result=True)
         np.testing.assert_allclose(b.loc, a.loc) if len(a) else None
+
+
+def _changed_rows(det_dir, res_dir, ids) -> tuple[int, int]:
+    """(rows whose 3D box differs from the detector's, rows equal to it) over the frames' result files."""
+    changed = kept = 0
+    for fid in ids:
+        a = kitti.read_label(det_dir / f"{fid}.txt", result=True)
+        b = kitti.read_label(res_dir / f"{fid}.txt", result=True)
+        assert len(a) == len(b)
+        same = (np.abs(a.loc - b.loc).max(1, initial=0) < 1e-6) & (np.abs(a.ry - b.ry) < 1e-6) if len(a) else []
+        kept += int(np.sum(same))
+        changed += len(a) - int(np.sum(same))
+    return changed, kept
+
+
+def _assert_gt_yaw(world, res_dir, ids):
+    n = 0
+    for fid in ids:
+        gt = kitti.read_label(world / "training/label_2" / f"{fid}.txt")
+        res = kitti.read_label(res_dir / f"{fid}.txt", result=True)
+        car = np.flatnonzero(gt.type == "Car")
+        match = L.match_greedy(res.bbox, gt.bbox[car])
+        for r in np.flatnonzero(match >= 0):
+            assert abs(geo.wrap_angle(res.ry[r] - gt.ry[car[match[r]]])) < 1e-3
+            n += 1
+    assert n > 0
 
 
 def test_oracle_source_refused_on_real_data(tmp_path):
@@ -401,9 +444,17 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
     m = D.run(ctx)
     ev = json.loads((work / "eval.json").read_text())["val"]
     assert set(ev) == {"base", "pnp", "pnp_fusion", "oracle_pnp", "oracle_pnp_fusion", "pnp_fusion_no_tta",
-                       "pnp_fusion_no_score"}
+                       "pnp_fusion_no_score", "hybrid_iou", "base_pnp_yaw", "swap_true_depth", "swap_true_yaw",
+                       "swap_true_score", "swap_base_true_depth"}
     s = m["val"]["solve"]
-    assert s["solved"] + s["unsolved"] == m["val"]["detections"]
+    c = ev["pnp"]["counts"]
+    assert (c["pnp"], c["detector"]) == (s["solved"], s["unsolved"])
+    # hybrid: a selection among the fused boxes (never more PnP boxes than pnp_fusion), counted as such
+    h = ev["hybrid_iou"]["counts"]
+    assert h["pnp"] <= ev["pnp_fusion"]["counts"]["pnp"] and h["pnp"] + h["detector"] == c["detections"]
+    assert h["detector_why"].get("not_selected", 0) == ev["pnp_fusion"]["counts"]["pnp"] - h["pnp"]
+    prof = m["hybrid_calibration"]
+    assert prof["split"] == "train" and len(prof["mean_iou"]) == len(prof["edges"]) - 1
     assert m["val"]["oracle_solve"]["solved"] > 0
     ids = kitti.read_split(tiny_world / "ImageSets" / "val.txt")[:2]
     assert sorted(p.stem for p in (work / "results/val/data").glob("*.txt")) == sorted(ids)

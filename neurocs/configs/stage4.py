@@ -21,3 +21,6 @@ class Stage4Config:
     huber_delta: float = 0.01  # Huber threshold in normalized image units
     eval_protocol: Literal["python", "devkit"] = "python"  # evaluator semantics
     pictures: int = 4  # frames drawn with boxes and bird's-eye views
+    primary: str = ""  # the variant published as results/ ("" = pnp_fusion if fusion else pnp; any variant name, e.g. hybrid_iou)
+    hybrid_calibration_split: str = "train"  # split whose detector results calibrate hybrid_iou (the detector's expected IoU by depth); "" = no hybrid
+    analysis: bool = True  # error analysis (analysis.json, analysis/*.png) and oracle swaps (swap_*) where GT labels exist

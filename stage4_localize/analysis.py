@@ -1,0 +1,300 @@
+"""Stage 4 error analysis: where the AP goes (pure functions; the driver writes ``analysis.json`` and PNGs).
+
+Every detection of a split is matched one-to-one to a GT row of the evaluated classes by 2D IoU
+(greedy, highest first, IoU >= MATCH_IOU; :func:`stage4_localize.localize.match_greedy`). For matched
+detections each variant's box is compared with its GT box:
+
+* ``depth_rel``  signed relative depth error of the box centre, ``(z - z_gt) / z_gt``
+* ``lateral``    signed lateral error of the box centre, ``x - x_gt`` (metres, camera frame)
+* ``yaw_err``    ``|wrap(yaw - yaw_gt)|`` in degrees; a *flip* is ``yaw_err > 90``
+* ``iou3d``      3D IoU with the GT box (KITTI convention, :func:`neurocs.iou.iou_3d`)
+
+summarized by GT distance (centre depth) and GT occlusion level. The student's NOCS (synthetic world only)
+is compared with the exact NOCS at the crop's pixel centres (:func:`nocs_error_record`): error in cm
+(NOCS error times the GT size), silhouette edge against interior, the shrinkage of the predicted NOCS toward
+the centre (mean ``|o_hat|`` over mean ``|o|`` per axis: a shrunk NOCS map makes PnP put the car too close),
+and a reliability table of the predicted Laplace scale against the real error.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from neurocs import geometry as geo
+from neurocs.iou import iou_3d
+
+DEPTH_BINS = (0.0, 20.0, 40.0, np.inf)          # metres, GT centre depth
+OCCLUSION_LEVELS = (0, 1, 2)                     # KITTI occluded field (3 = unknown is folded into 2)
+EDGE_PX = 2.0                                    # crop pixels within this distance of the silhouette edge
+SIGMA_BINS = (0.0, 0.02, 0.04, 0.08, 0.16, np.inf)  # predicted Laplace scale (NOCS units) for reliability
+
+
+@dataclass
+class GTMatch:
+    """The GT box of every detection of a split (NaN / -1 where unmatched)."""
+    matched: np.ndarray    # [N] bool
+    center: np.ndarray     # [N, 3] GT box centre
+    dims: np.ndarray       # [N, 3] GT h w l
+    yaw: np.ndarray        # [N] GT ry
+    occluded: np.ndarray   # [N] int GT occlusion level (-1 unmatched)
+    row: np.ndarray        # [N] GT label row in its frame (-1 unmatched)
+
+    @property
+    def depth(self) -> np.ndarray:
+        return self.center[:, 2]
+
+
+def match_split(frame_of: np.ndarray, row_of: np.ndarray, frame_ids, det_boxes2d: dict, gt_labels: dict,
+                classes, min_iou: float) -> GTMatch:
+    """Greedy 2D-IoU matching per frame. det_boxes2d: frame id -> [D, 4] (row order); gt_labels: frame id ->
+    kitti.Labels. frame_of / row_of [N] locate each flat detection."""
+    from stage4_localize.localize import match_greedy
+    N = len(frame_of)
+    out = GTMatch(np.zeros(N, bool), np.full((N, 3), np.nan), np.full((N, 3), np.nan), np.full(N, np.nan),
+                  np.full(N, -1, np.int64), np.full(N, -1, np.int64))
+    for fi, fid in enumerate(frame_ids):
+        idx = np.flatnonzero(frame_of == fi)
+        gt = gt_labels.get(fid)
+        if len(idx) == 0 or gt is None or len(gt) == 0:
+            continue
+        rows = np.flatnonzero(np.isin(gt.type, classes))
+        m = match_greedy(np.asarray(det_boxes2d[fid])[row_of[idx]], gt.bbox[rows], min_iou)
+        ok = m >= 0
+        sel, g = idx[ok], rows[m[ok]]
+        out.matched[sel] = True
+        out.center[sel] = geo.bottom_center_to_center(gt.loc[g], gt.dims[g])
+        out.dims[sel] = gt.dims[g]
+        out.yaw[sel] = gt.ry[g]
+        out.occluded[sel] = np.minimum(gt.occluded[g].astype(np.int64), 2)
+        out.row[sel] = g
+    return out
+
+
+def box_errors(center: np.ndarray, dims: np.ndarray, yaw: np.ndarray, gt: GTMatch) -> dict[str, np.ndarray]:
+    """Per-detection errors of boxes [N] against their GT (NaN where unmatched or the box is not finite)."""
+    N = len(yaw)
+    m = gt.matched & np.isfinite(center).all(1) & np.isfinite(yaw) & np.isfinite(dims).all(1)
+    out = {k: np.full(N, np.nan) for k in ("depth_rel", "lateral", "yaw_err", "iou3d")}
+    if not m.any():
+        return out
+    c, g = center[m], gt.center[m]
+    out["depth_rel"][m] = (c[:, 2] - g[:, 2]) / g[:, 2]
+    out["lateral"][m] = c[:, 0] - g[:, 0]
+    out["yaw_err"][m] = np.degrees(np.abs(geo.wrap_angle(yaw[m] - gt.yaw[m])))
+    loc = geo.center_to_bottom_center(c, dims[m])
+    gloc = geo.center_to_bottom_center(g, gt.dims[m])
+    out["iou3d"][m] = np.array([iou_3d(loc[i][None], dims[m][i][None], [yaw[m][i]], gloc[i][None],
+                                       gt.dims[m][i][None], [gt.yaw[m][i]])[0, 0] for i in range(int(m.sum()))])
+    return out
+
+
+def _stats(e: dict[str, np.ndarray], sel: np.ndarray) -> dict:
+    n = int(sel.sum())
+    if n == 0:
+        return {"n": 0}
+    d, lat, y, iou = (e[k][sel] for k in ("depth_rel", "lateral", "yaw_err", "iou3d"))
+    r = lambda v, k=4: round(float(v), k)
+    return {"n": n, "depth_rel_median": r(np.median(d)), "depth_rel_mean": r(d.mean()),
+            "abs_depth_rel_median": r(np.median(np.abs(d))), "abs_lateral_m_median": r(np.median(np.abs(lat))),
+            "yaw_err_deg_median": r(np.median(y), 2), "flip_rate": r((y > 90.0).mean()),
+            "iou3d_mean": r(iou.mean()), "iou3d_ge_0.7": r((iou >= 0.7).mean()), "iou3d_ge_0.5": r((iou >= 0.5).mean())}
+
+
+def _bin_name(lo, hi) -> str:
+    return f"{lo:g}-{hi:g}m" if np.isfinite(hi) else f">{lo:g}m"
+
+
+def summarize_errors(e: dict[str, np.ndarray], gt: GTMatch) -> dict:
+    """{"all": stats, "by_distance": {bin: stats}, "by_occlusion": {level: stats}} over matched detections
+    whose box is finite."""
+    ok = np.isfinite(e["iou3d"])
+    out = {"all": _stats(e, ok), "by_distance": {}, "by_occlusion": {}}
+    for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]):
+        out["by_distance"][_bin_name(lo, hi)] = _stats(e, ok & (gt.depth >= lo) & (gt.depth < hi))
+    for lev in OCCLUSION_LEVELS:
+        out["by_occlusion"][str(lev)] = _stats(e, ok & (gt.occluded == lev))
+    return out
+
+
+# ------------------------------------------------------------------------ hybrid: detector's expected IoU
+
+def detector_iou_profile(depth: np.ndarray, iou: np.ndarray, bins=DEPTH_BINS) -> dict:
+    """Mean 3D IoU of the detector's true positives per depth bin (the calibration of the hybrid rule):
+    depth [M] the detector's own depth d of matched detections, iou [M] their 3D IoU with GT.
+    Returns {"edges": [...], "mean_iou": [...], "n": [...]}; an empty bin takes the overall mean."""
+    depth, iou = np.asarray(depth, np.float64), np.asarray(iou, np.float64)
+    ok = np.isfinite(depth) & np.isfinite(iou)
+    overall = float(iou[ok].mean()) if ok.any() else 0.0
+    mean, n = [], []
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        s = ok & (depth >= lo) & (depth < hi)
+        n.append(int(s.sum()))
+        mean.append(float(iou[s].mean()) if s.sum() >= 5 else overall)
+    return {"edges": [float(b) for b in bins], "mean_iou": mean, "n": n, "overall": overall}
+
+
+def expected_detector_iou(profile: dict, depth: np.ndarray) -> np.ndarray:
+    """The detector's expected IoU at its own depth d (a step function of the profile's bins)."""
+    edges = np.asarray(profile["edges"], np.float64)
+    k = np.clip(np.searchsorted(edges, np.asarray(depth, np.float64), side="right") - 1, 0, len(edges) - 2)
+    return np.asarray(profile["mean_iou"], np.float64)[k]
+
+
+# ------------------------------------------------------------------------------- the student's NOCS
+
+def nocs_error_record(nocs_pred: np.ndarray, fg_prob: np.ndarray, log_sigma: np.ndarray, window,
+                      exact_nocs: np.ndarray, exact_inst: np.ndarray, inst_id: int, dims_hwl: np.ndarray,
+                      fg_threshold: float) -> np.ndarray | None:
+    """Compare one crop prediction with the exact NOCS at the crop's pixel centres.
+
+    nocs_pred [S, S, 3], fg_prob / log_sigma [S, S] over window (x0, y0, x1, y1); exact_nocs [H, W, 3] and
+    exact_inst [H, W] of the frame (nearest pixel), inst_id the matched GT row + 1, dims_hwl the GT size.
+    Pixels: the exact instance's pixels that the student also calls foreground. Returns a record vector
+    (see :data:`RECORD_FIELDS`) or None when no pixel qualifies."""
+    from neurocs.dataset import crop_pixel_centres
+    S0, S1 = fg_prob.shape
+    uv = crop_pixel_centres(window, (S0, S1)).reshape(S0, S1, 2)
+    H, W = exact_inst.shape
+    u = np.clip(np.round(uv[..., 0]).astype(np.int64), 0, W - 1)
+    v = np.clip(np.round(uv[..., 1]).astype(np.int64), 0, H - 1)
+    inside = (uv[..., 0] >= -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < H - 0.5)
+    gt_m = inside & (exact_inst[v, u] == inst_id)
+    sel = gt_m & (fg_prob > fg_threshold) & np.isfinite(nocs_pred).all(-1)
+    if not sel.any():
+        return None
+    o = exact_nocs[v, u].astype(np.float64)
+    lhw = geo.dims_hwl_to_lhw(dims_hwl)
+    err_cm = np.linalg.norm((nocs_pred.astype(np.float64) - o) * lhw, axis=-1) * 100.0
+    dist = cv2.distanceTransform(np.pad(gt_m.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    edge = sel & (dist <= EDGE_PX)
+    inner = sel & ~edge
+    abs_err_nocs = np.abs(nocs_pred.astype(np.float64) - o).mean(-1)
+    sig = np.exp(log_sigma.astype(np.float64))
+    rel = []
+    for lo, hi in zip(SIGMA_BINS[:-1], SIGMA_BINS[1:]):
+        s = sel & (sig >= lo) & (sig < hi)
+        rel += [float(s.sum()), float(abs_err_nocs[s].sum()), float(sig[s].sum())]
+    rec = [float(sel.sum()), float(err_cm[sel].sum()), float(np.median(err_cm[sel])),
+           float(edge.sum()), float(err_cm[edge].sum()), float(inner.sum()), float(err_cm[inner].sum()),
+           *np.abs(nocs_pred[sel].astype(np.float64)).sum(0).tolist(), *np.abs(o[sel]).sum(0).tolist(),
+           float(gt_m.sum()), float((gt_m & (fg_prob > fg_threshold)).sum()), float((fg_prob > fg_threshold).sum()),
+           *rel]
+    return np.asarray(rec, np.float64)
+
+
+RECORD_FIELDS = ("n", "err_sum", "err_median", "n_edge", "err_sum_edge", "n_inner", "err_sum_inner",
+                 "abs_pred_x", "abs_pred_y", "abs_pred_z", "abs_true_x", "abs_true_y", "abs_true_z",
+                 "gt_px", "gt_and_fg_px", "fg_px") + tuple(
+    f"rel{i}_{k}" for i in range(len(SIGMA_BINS) - 1) for k in ("n", "err", "sigma"))
+
+
+def _nocs_stats(R: np.ndarray) -> dict:
+    if len(R) == 0:
+        return {"n_instances": 0}
+    f = {k: i for i, k in enumerate(RECORD_FIELDS)}
+    tot = R.sum(0)
+    r = lambda v, k=3: round(float(v), k)
+    div = lambda a, b: r(a / b) if b > 0 else None
+    shrink = [div(tot[f[f"abs_pred_{a}"]], tot[f[f"abs_true_{a}"]]) for a in "xyz"]
+    return {"n_instances": int(len(R)), "n_pixels": int(tot[f["n"]]),
+            "err_cm_mean": div(tot[f["err_sum"]], tot[f["n"]]),
+            "err_cm_median_of_instances": r(np.median(R[:, f["err_median"]])),
+            "err_cm_edge": div(tot[f["err_sum_edge"]], tot[f["n_edge"]]),
+            "err_cm_interior": div(tot[f["err_sum_inner"]], tot[f["n_inner"]]),
+            "edge_pixel_fraction": div(tot[f["n_edge"]], tot[f["n"]]),
+            "shrinkage_xyz": shrink,
+            "mask_recall": div(tot[f["gt_and_fg_px"]], tot[f["gt_px"]]),
+            "mask_precision_vs_visible": div(tot[f["gt_and_fg_px"]], tot[f["fg_px"]])}
+
+
+def summarize_nocs(R: np.ndarray, gt: GTMatch, det_index: np.ndarray) -> dict:
+    """Tables over the records R [M, F] of detections det_index [M]: overall, by distance, by occlusion,
+    and the reliability of the predicted scale (mean predicted sigma vs mean |error| per sigma bin)."""
+    R = np.asarray(R, np.float64).reshape(-1, len(RECORD_FIELDS))
+    depth = gt.depth[det_index] if len(det_index) else np.zeros(0)
+    occ = gt.occluded[det_index] if len(det_index) else np.zeros(0, np.int64)
+    out = {"all": _nocs_stats(R), "by_distance": {}, "by_occlusion": {}, "reliability": []}
+    for lo, hi in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:]):
+        out["by_distance"][_bin_name(lo, hi)] = _nocs_stats(R[(depth >= lo) & (depth < hi)])
+    for lev in OCCLUSION_LEVELS:
+        out["by_occlusion"][str(lev)] = _nocs_stats(R[occ == lev])
+    tot = R.sum(0) if len(R) else np.zeros(len(RECORD_FIELDS))
+    f = {k: i for i, k in enumerate(RECORD_FIELDS)}
+    for i, (lo, hi) in enumerate(zip(SIGMA_BINS[:-1], SIGMA_BINS[1:])):
+        n = tot[f[f"rel{i}_n"]]
+        out["reliability"].append({"sigma_bin": _bin_name(lo, hi).replace("m", ""), "pixels": int(n),
+                                   "mean_sigma": round(float(tot[f[f"rel{i}_sigma"]] / n), 4) if n else None,
+                                   "mean_abs_err": round(float(tot[f[f"rel{i}_err"]] / n), 4) if n else None})
+    return out
+
+
+# ------------------------------------------------------------------------------------------ pictures
+
+PALETTE = [(90, 90, 90), (30, 120, 230), (230, 90, 30), (40, 170, 60), (170, 60, 170), (200, 170, 20)]
+
+
+def histogram_png(series: dict[str, np.ndarray], edges: np.ndarray, title: str, xlabel: str,
+                  size=(520, 300)) -> np.ndarray:
+    """Overlaid normalized histograms (step lines, one colour per series, legend with n and median) as an
+    RGB image. Values outside the edges are clipped into the first / last bin."""
+    W, H = size
+    ml, mr, mt, mb = 46, 12, 30, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    edges = np.asarray(edges, np.float64)
+    hists = {}
+    for name, v in series.items():
+        v = np.asarray(v, np.float64)
+        v = v[np.isfinite(v)]
+        h = np.histogram(np.clip(v, edges[0], edges[-1]), edges)[0].astype(np.float64)
+        hists[name] = (h / max(h.sum(), 1.0), v)
+    ymax = max([h.max() for h, _ in hists.values()] + [1e-6]) * 1.1
+    x0, y0, w, h = ml, mt, W - ml - mr, H - mt - mb
+    cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
+    X = lambda x: int(x0 + (x - edges[0]) / (edges[-1] - edges[0]) * w)
+    Y = lambda y: int(y0 + h - y / ymax * h)
+    for t in np.linspace(edges[0], edges[-1], 5):
+        cv2.line(img, (X(t), y0 + h), (X(t), y0 + h + 4), (0, 0, 0), 1)
+        cv2.putText(img, f"{t:.3g}", (X(t) - 12, y0 + h + 16), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    for t in np.linspace(0, ymax, 4):
+        cv2.putText(img, f"{t:.2f}", (2, Y(t) + 4), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title, (x0, 18), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, xlabel, (x0 + w // 2 - 4 * len(xlabel), H - 6), font, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    for k, (name, (hh, v)) in enumerate(hists.items()):
+        col = PALETTE[k % len(PALETTE)]
+        pts = []
+        for i in range(len(hh)):
+            pts += [(X(edges[i]), Y(hh[i])), (X(edges[i + 1]), Y(hh[i]))]
+        cv2.polylines(img, [np.asarray(pts, np.int32)], False, col, 2 if k else 1, cv2.LINE_AA)
+        med = f"{np.median(v):.3g}" if len(v) else "-"
+        cv2.putText(img, f"{name} (n={len(v)}, median {med})", (x0 + w - 250, y0 + 14 + 14 * k), font, 0.36,
+                    col, 1, cv2.LINE_AA)
+    return img
+
+
+def reliability_png(rel: list[dict], title: str, size=(320, 300)) -> np.ndarray:
+    """Mean |NOCS error| against mean predicted sigma per sigma bin (Laplace: calibrated means on the
+    diagonal), log-log."""
+    W, H = size
+    ml, mr, mt, mb = 46, 12, 30, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    lo, hi = np.log10(0.005), np.log10(0.5)
+    x0, y0, w, h = ml, mt, W - ml - mr, H - mt - mb
+    X = lambda s: int(x0 + (np.log10(max(s, 1e-6)) - lo) / (hi - lo) * w)
+    Y = lambda s: int(y0 + h - (np.log10(max(s, 1e-6)) - lo) / (hi - lo) * h)
+    cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
+    cv2.line(img, (x0, y0 + h), (x0 + w, y0), (200, 200, 200), 1)
+    for t in (0.01, 0.03, 0.1, 0.3):
+        cv2.putText(img, f"{t:g}", (X(t) - 8, y0 + h + 14), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{t:g}", (4, Y(t) + 4), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title, (x0, 18), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "predicted sigma (NOCS units)", (x0 + 20, H - 6), font, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+    pts = [(X(r["mean_sigma"]), Y(r["mean_abs_err"])) for r in rel if r.get("mean_sigma") and r.get("mean_abs_err")]
+    for p in pts:
+        cv2.circle(img, p, 4, (30, 120, 230), -1, cv2.LINE_AA)
+    if len(pts) >= 2:
+        cv2.polylines(img, [np.asarray(pts, np.int32)], False, (30, 120, 230), 1, cv2.LINE_AA)
+    return img

@@ -1,0 +1,138 @@
+"""Stage 4 variants and error analysis: hand-computed cases."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from neurocs import geometry as geo
+from stage4_localize import analysis as A
+from stage4_localize import localize as L
+from stage4_localize import variants as V
+
+P2 = np.array([[7.070493e+02, 0.0, 6.040814e+02, 4.575831e+01],
+               [0.0, 7.070493e+02, 1.805066e+02, -3.454157e-01],
+               [0.0, 0.0, 1.0, 4.981016e-03]])
+_, B = geo.split_p2(P2)
+
+
+def _gt(centers, yaws, dims=(1.5, 1.6, 4.0), occ=None, matched=None):
+    n = len(centers)
+    return A.GTMatch(matched=np.ones(n, bool) if matched is None else np.asarray(matched),
+                     center=np.asarray(centers, float), dims=np.tile(dims, (n, 1)).astype(float),
+                     yaw=np.asarray(yaws, float), occluded=np.zeros(n, np.int64) if occ is None else np.asarray(occ),
+                     row=np.arange(n))
+
+
+def test_box_errors_hand_cases():
+    gt = _gt([[1.0, 1.0, 10.0], [-2.0, 1.0, 30.0], [0.0, 1.0, 50.0]], [0.0, 0.5, 1.0], matched=[True, True, False])
+    center = np.array([[1.0, 1.0, 11.0], [-1.5, 1.0, 30.0], [0.0, 1.0, 50.0]])
+    dims = np.tile([1.5, 1.6, 4.0], (3, 1))
+    yaw = np.array([0.0, 0.5 + np.pi, 1.0])
+    e = A.box_errors(center, dims, yaw, gt)
+    # row 0: 1 m too far at 10 m -> +0.1, no lateral error, same yaw; IoU of two 4 m long boxes shifted 1 m
+    # along their width axis (z, width 1.6): overlap 0.6 / (2 * 1.6 - 0.6) = 0.6 / 2.6
+    assert e["depth_rel"][0] == pytest.approx(0.1) and e["lateral"][0] == pytest.approx(0.0)
+    assert e["yaw_err"][0] == pytest.approx(0.0, abs=1e-9)
+    assert e["iou3d"][0] == pytest.approx(0.6 / 2.6, rel=1e-6)
+    # row 1: 0.5 m lateral, a flip (180 deg), same footprint -> IoU 1
+    assert e["lateral"][1] == pytest.approx(0.5) and e["yaw_err"][1] == pytest.approx(180.0)
+    # row 2 unmatched: NaN everywhere
+    assert all(np.isnan(e[k][2]) for k in e)
+    s = A.summarize_errors(e, gt)
+    assert s["all"]["n"] == 2 and s["all"]["flip_rate"] == pytest.approx(0.5)
+    assert s["by_distance"]["0-20m"]["n"] == 1 and s["by_distance"]["20-40m"]["n"] == 1
+    assert s["by_distance"][">40m"] == {"n": 0}
+
+
+def test_detector_profile_and_expected_iou():
+    depth = np.r_[np.full(10, 5.0), np.full(10, 30.0), [45.0]]
+    iou = np.r_[np.full(10, 0.8), np.full(10, 0.4), [0.1]]
+    prof = A.detector_iou_profile(depth, iou)
+    # bins 0-20, 20-40, >40 (only one sample there: fewer than 5 -> the overall mean)
+    overall = (8.0 + 4.0 + 0.1) / 21
+    assert prof["mean_iou"] == pytest.approx([0.8, 0.4, overall]) and prof["n"] == [10, 10, 1]
+    np.testing.assert_allclose(A.expected_detector_iou(prof, [1.0, 19.9, 20.0, 80.0]), [0.8, 0.8, 0.4, overall])
+
+
+def _base(n=3):
+    return V.Base(center=np.array([[0.0, 1.0, 10.0], [2.0, 1.0, 20.0], [-3.0, 1.0, 30.0]])[:n],
+                  dims=np.tile([1.5, 1.6, 4.0], (n, 1)), yaw=np.zeros(n), score=np.array([0.9, 0.8, 0.7])[:n],
+                  depth=np.array([10.0, 20.0, 30.0])[:n], b=np.tile(B, (n, 1)), in_class=np.ones(n, bool))
+
+
+def _sol(center, yaw, status):
+    n = len(status)
+    return L.SolveOutput(yaw=np.asarray(yaw, float), center=np.asarray(center, float), cost=np.zeros(n),
+                         status=np.asarray(status), num_points=np.full(n, 100), seconds=0.0)
+
+
+def test_pnp_hybrid_and_counts():
+    base = _base()
+    sol = _sol([[0.1, 1.0, 11.0], [np.nan] * 3, [-3.1, 1.0, 28.0]], [0.2, np.nan, 0.3],
+               [L.SOLVED, L.FEW_POINTS, L.SOLVED])
+    pred_iou = np.array([0.7, 1.0, 0.2])
+    pnp = V.pnp_variant(base, sol, pred_iou * base.score, "")
+    np.testing.assert_allclose(pnp.score, [0.63, 0.8, 0.14])        # failed row keeps the detector's score
+    np.testing.assert_allclose(pnp.center[1], base.center[1])
+    assert V.counts(pnp, base.in_class) == {"detections": 3, "pnp": 2, "detector": 1,
+                                            "detector_why": {"few_points": 1}}
+    fused = V.fusion_variant(base, pnp, "")
+    # k = (d + t_z) / (2 t_z) = (10 + 11) / 22 for row 0
+    assert fused.extra["k"][0] == pytest.approx(21 / 22)
+    np.testing.assert_allclose(fused.dims[0], base.dims[0] * 21 / 22)
+    hyb = V.hybrid_variant(base, fused, pred_iou, np.array([0.5, 0.5, 0.5]), "train")
+    assert hyb.own.tolist() == [True, False, False]             # row 2: predicted 0.2 < expected 0.5
+    np.testing.assert_allclose(hyb.score, [0.7 * 0.9, 0.5 * 0.8, 0.5 * 0.7])
+    np.testing.assert_allclose(hyb.center[2], base.center[2])
+    assert V.counts(hyb, base.in_class)["detector_why"] == {"few_points": 1, "not_selected": 1}
+
+
+def test_swap_true_depth_keeps_the_projection():
+    base = _base(1)
+    sol = _sol([[0.5, 1.2, 12.0]], [0.3], [L.SOLVED])
+    pnp = V.pnp_variant(base, sol, base.score, "")
+    fused = V.fusion_variant(base, pnp, "")
+    gt = _gt([[0.4, 1.1, 15.0]], [0.25])
+    sw = V.swap_variants(base, pnp, fused, gt, np.array([0.5]))
+    c = sw["swap_true_depth"].center[0]
+    assert c[2] == pytest.approx(15.0)
+    # the centre's projection through P2 is unchanged by the move along the viewing ray
+    uv0, _ = geo.project_rect_to_image(sol.center[:1], P2)
+    uv1, _ = geo.project_rect_to_image(c[None], P2)
+    np.testing.assert_allclose(uv1, uv0, atol=1e-9)
+    assert sw["swap_true_yaw"].yaw[0] == pytest.approx(0.25) and sw["swap_true_score"].score[0] == 0.5
+    assert all(v.oracle for v in sw.values())
+
+
+def test_nocs_record_shrinkage_edges_and_reliability():
+    # a 20 x 20 image whose instance 1 covers rows/cols 4..15; exact NOCS varies linearly; the crop window
+    # is the image itself sampled at 20 x 20 (pixel centres coincide with the image's)
+    H = W = 20
+    inst = np.zeros((H, W), np.int32)
+    inst[4:16, 4:16] = 1
+    jj, ii = np.meshgrid(np.arange(W), np.arange(H))
+    exact = np.stack([(jj - 9.5) / 24.0, (ii - 9.5) / 24.0, np.full((H, W), 0.2)], -1).astype(np.float32)
+    pred = 0.5 * exact                                   # shrunk by half toward the centre
+    fg = (inst == 1).astype(np.float64)
+    log_sigma = np.full((H, W), np.log(0.05))
+    dims = np.array([1.0, 1.0, 1.0])                     # h w l = 1 -> error in cm = 100 x NOCS error
+    rec = A.nocs_error_record(pred, fg, log_sigma, (0, 0, W, H), exact, inst, 1, dims, 0.5)
+    stats = A.summarize_nocs(rec[None], _gt([[0, 1, 10.0]], [0.0]), np.array([0]))
+    a = stats["all"]
+    assert a["n_pixels"] == 144 and a["shrinkage_xyz"] == pytest.approx([0.5, 0.5, 0.5], abs=1e-6)
+    # edge pixels (within 2 px of the silhouette) are the outer 2 rings: 144 - 8 x 8 = 80
+    assert a["edge_pixel_fraction"] == pytest.approx(80 / 144, abs=1e-3)
+    err = np.linalg.norm(0.5 * exact[4:16, 4:16].astype(np.float64), axis=-1) * 100
+    assert a["err_cm_mean"] == pytest.approx(err.mean(), rel=1e-3)
+    assert a["err_cm_edge"] > a["err_cm_interior"]       # the error grows with |o|, largest at the rim
+    rel = [r for r in stats["reliability"] if r["pixels"]]
+    assert len(rel) == 1 and rel[0]["mean_sigma"] == pytest.approx(0.05)
+    exp_abs = np.abs(0.5 * exact[4:16, 4:16].astype(np.float64)).mean(-1).mean()
+    assert rel[0]["mean_abs_err"] == pytest.approx(exp_abs, rel=1e-3)
+
+
+def test_histogram_png_draws_each_series():
+    img = A.histogram_png({"a": np.r_[np.zeros(10), 1.0], "b": np.full(5, 0.5)}, np.linspace(0, 1, 11), "t", "x")
+    assert img.shape == (300, 520, 3) and img.dtype == np.uint8
+    for col in A.PALETTE[:2]:
+        assert (np.abs(img.astype(int) - col).sum(-1) == 0).any()
