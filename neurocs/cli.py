@@ -6,6 +6,7 @@ point group, so the core imports no stage.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from importlib import metadata
 from pathlib import Path
@@ -21,22 +22,84 @@ def _default_config() -> str | None:
 
 
 class _Ctx:
-    def __init__(self, config_path, overrides):
+    def __init__(self, config_path, overrides, debug=False):
         self.config_path = config_path
         self.overrides = list(overrides)
+        self.debug = debug
 
     def load(self, extra=()) -> PipelineConfig:
-        try:
-            return load_config(self.config_path, self.overrides + list(extra))
-        except ConfigError as e:
-            raise click.ClickException(str(e)) from None
+        return load_config(self.config_path, self.overrides + list(extra))
 
 
-_set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                           help="override a config value, e.g. --set stage3.epochs=2 (repeatable)")
+_set_option_only = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                                help="override a config value, e.g. --set stage3.epochs=2 (repeatable)")
+
+
+def _sub_config(ctx, param, value):
+    """``--config`` after the subcommand: replaces the one given before it (or the default)."""
+    if value is not None:
+        ctx.ensure_object(_Ctx).config_path = value
+
+
+def _sub_debug(ctx, param, value):
+    if value:
+        ctx.ensure_object(_Ctx).debug = True
+
+
+_config_option = click.option("--config", type=click.Path(dir_okay=False), default=None, expose_value=False,
+                              callback=_sub_config, help="pipeline config (also accepted before the command)")
+_debug_option = click.option("--debug", is_flag=True, expose_value=False, callback=_sub_debug,
+                             help="show the traceback of an error (also accepted before the command)")
+
+
+def _set_option(f):
+    """--set, --config and --debug: accepted after the subcommand as well as before it."""
+    return _set_option_only(_config_option(_debug_option(f)))
+
+
+def _user_error_types() -> tuple[type, ...]:
+    """The project's own error types (a user mistake: message, no traceback), plus OSError (a path that
+    cannot be read or written). Only modules already imported can have raised theirs."""
+    found: list[type] = [ConfigError, OSError]
+    for mod, names in (("neurocs.kitti", ("KittiFormatError",)), ("neurocs.pipeline", ("PipelineError",)),
+                       ("neurocs.labels_h5", ("LabelFileError",)),
+                       ("neurocs.synth.world", ("SynthConfigError", "WorldPathError"))):
+        m = sys.modules.get(mod)
+        found += [getattr(m, n) for n in names if m is not None and hasattr(m, n)]
+    return tuple(found)
+
+
+def _user_message(e: BaseException) -> str:
+    if isinstance(e, OSError) and getattr(e, "filename", None) and e.strerror:
+        return f"{e.filename}: {e.strerror}"
+    return str(e)
+
+
+def _output_path(path: str, option: str) -> Path:
+    """Check (before any work) that an output file can be written: its folder exists or is created."""
+    p = Path(path).expanduser()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise click.ClickException(f"{p}: cannot create the folder of {option} ({e.strerror or e})") from None
+    if p.is_dir():
+        raise click.ClickException(f"{p}: {option} names a folder, expected a file")
+    if not os.access(p.parent, os.W_OK):
+        raise click.ClickException(f"{p}: the folder of {option} is not writable")
+    return p
 
 
 class _Group(click.Group):
+    def invoke(self, ctx):
+        """The one place where the project's errors become ``Error: <file>[:<line>]: <what>`` (exit 1)."""
+        try:
+            return super().invoke(ctx)
+        except _user_error_types() as e:
+            obj = ctx.find_object(_Ctx)
+            if obj is not None and obj.debug:
+                raise
+            raise click.ClickException(_user_message(e) + "  (--debug shows the traceback)") from None
+
     def list_commands(self, ctx):
         self._load_plugins()
         return super().list_commands(ctx)
@@ -64,11 +127,12 @@ class _Group(click.Group):
 @click.group(cls=_Group)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=_default_config,
               help="pipeline config (default: ./pipeline.yaml if present, else built-in defaults)")
-@_set_option
+@_set_option_only
+@click.option("--debug", is_flag=True, help="show the traceback of an error instead of one line")
 @click.pass_context
-def main(ctx, config_path, overrides):
+def main(ctx, config_path, overrides, debug):
     """NeurOCS: neural NOCS supervision for monocular 3D car localization."""
-    ctx.obj = _Ctx(config_path, overrides)
+    ctx.obj = _Ctx(config_path, overrides, debug)
 
 
 @main.command()
@@ -86,7 +150,7 @@ def main(ctx, config_path, overrides):
 def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, shard_text, overrides):
     """Run the pipeline: skip fresh stages, run stale or missing ones."""
     from neurocs import distributed as D
-    from neurocs.pipeline import PipelineError, run_pipeline
+    from neurocs.pipeline import run_pipeline
     cfg = obj.load(overrides)
     if nproc > 1 or nnodes > 1 or print_command:
         if shard_text:
@@ -117,10 +181,7 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
             shard = D.parse_shard(shard_text)
         except ValueError as e:
             raise click.ClickException(str(e)) from None
-    try:
-        records = run_pipeline(cfg, stages, force=force, shard=shard if shard.distributed else None)
-    except PipelineError as e:
-        raise click.ClickException(str(e)) from None
+    records = run_pipeline(cfg, stages, force=force, shard=shard if shard.distributed else None)
     if not shard.is_main or (shard.distributed and not shard.group):
         return
     click.echo("\nsummary:")
@@ -141,12 +202,9 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
 @click.pass_obj
 def status(obj: _Ctx, overrides):
     """Show each stage as fresh, stale, partial or missing."""
-    from neurocs.pipeline import PipelineError, pipeline_status
+    from neurocs.pipeline import pipeline_status
     cfg = obj.load(overrides)
-    try:
-        rows = pipeline_status(cfg)
-    except PipelineError as e:
-        raise click.ClickException(str(e)) from None
+    rows = pipeline_status(cfg)
     click.echo(f"run {cfg.run.name!r} in {cfg.run.runs_dir}")
     for s in rows:
         click.echo(f"  {s.name:16s} {s.key}  {s.state:8s} {s.created}  {s.detail}")
@@ -173,22 +231,29 @@ def config(obj: _Ctx, docs, overrides):
 @click.option("--json", "json_file", type=click.Path(dir_okay=False), help="write the AP figures as JSON")
 @click.option("--pr", "pr_png", type=click.Path(dir_okay=False), help="draw PR curves into this PNG")
 @click.option("--protocol", type=click.Choice(["python", "devkit"]), default="python", show_default=True)
-@click.option("--class", "current_class", default="Car", show_default=True)
-def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, current_class):
+@click.option("--class", "current_class", default="Car", show_default=True,
+              type=click.Choice(["Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck"], case_sensitive=False),
+              help="the evaluated class")
+@click.option("--allow-missing", is_flag=True,
+              help="evaluate even when more than half of the frames have no result file (they count as empty)")
+@_debug_option
+def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, current_class, allow_missing):
     """KITTI AP40 / AP11 (2D, BEV, 3D, AOS) of result files against labels, on the CPU."""
     from neurocs import evaluation
     from neurocs.kitti import KittiFormatError, read_split
-    try:
-        ids = read_split(split_file) if split_file else None
-        res = evaluation.evaluate_dirs(label_dir, result_dir, ids, current_class=current_class, protocol=protocol)
-    except KittiFormatError as e:
-        raise click.ClickException(str(e)) from None
+    json_path = _output_path(json_file, "--json") if json_file else None
+    pr_path = _output_path(pr_png, "--pr") if pr_png else None
+    ids = read_split(split_file) if split_file else None
+    if split_file and not ids:
+        raise KittiFormatError(f"{split_file}: the split file lists no frame ids")
+    res = evaluation.evaluate_dirs(label_dir, result_dir, ids, current_class=current_class, protocol=protocol,
+                                   max_missing_fraction=1.0 if allow_missing else 0.5,
+                                   log=lambda s: click.echo(s, err=True))
     click.echo(evaluation.format_table(res))
-    if json_file:
-        Path(json_file).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_file).write_text(json.dumps(res.to_json(), indent=2))
-    if pr_png:
-        evaluation.plot_pr_curves(res, pr_png)
+    if json_path:
+        json_path.write_text(json.dumps(res.to_json(), indent=2))
+    if pr_path:
+        evaluation.plot_pr_curves(res, pr_path)
 
 
 @main.command()
@@ -205,14 +270,10 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, overrides):
     cfg = obj.load(overrides).synth
     changes = {k: v for k, v in (("frames", frames), ("seed", seed)) if v is not None}
     cfg = dataclasses.replace(cfg, **changes)
-    from neurocs.synth.world import SynthConfigError, WorldPathError
     out = Path(out_dir)
     if (out / "world.json").exists():
         raise click.ClickException(f"{out} already holds a world (world.json exists); choose another --out")
-    try:
-        generate_world(cfg, out, progress=True)
-    except (SynthConfigError, WorldPathError) as e:
-        raise click.ClickException(str(e)) from None
+    generate_world(cfg, out, progress=True)  # WorldPathError / SynthConfigError: reported by _Group.invoke
     if preview:
         from neurocs.kitti import read_split
         ids = read_split(out / "ImageSets" / "train.txt")[:4]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass
@@ -40,6 +41,60 @@ class PipelineConfig:
     stage2: Stage2Config = field(default_factory=Stage2Config, metadata={"doc": "stage 2: NOCS pseudo labels in HDF5"})
     stage3: Stage3Config = field(default_factory=Stage3Config, metadata={"doc": "stage 3: the crop NOCS student"})
     stage4: Stage4Config = field(default_factory=Stage4Config, metadata={"doc": "stage 4: PnP, score, fusion, results"})
+
+
+_FLOAT_TEXT = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+# Ranges checked after loading: key -> (test, what it must be). Keys name the field as in the YAML.
+_POS, _NONNEG = (lambda v: v > 0, "must be > 0"), (lambda v: v >= 0, "must be >= 0")
+_ATLEAST1 = (lambda v: v >= 1, "must be >= 1")
+_NONEMPTY = (lambda v: len(v) > 0, "must not be empty")
+_FRACTION = (lambda v: 0 <= v <= 1, "must be in [0, 1]")
+RANGES: dict[str, tuple] = {
+    "run.name": (lambda v: bool(v.strip()) and "/" not in v, "must be a non-empty name without '/'"),
+    "run.num_threads": (lambda v: v >= 0, "must be >= 0 (0 = all cores)"),
+    "dataset.classes": _NONEMPTY, "dataset.max_frames": (lambda v: v >= 0, "must be >= 0 (0 = all)"),
+    "stage1.levels": (lambda v: len(v) > 0 and min(v) >= 2, "must be a non-empty list of resolutions >= 2"),
+    **{f"stage1.{k}": _ATLEAST1 for k in ("feat_dim", "hidden", "encoder_width", "ray_max_side", "n_samples",
+                                          "rays_per_instance", "instances_per_batch", "steps", "log_every",
+                                          "checkpoint_every", "eval_n_samples")},
+    **{f"stage1.{k}": _NONNEG for k in ("num_bases", "mlp_layers", "grid_init_std", "fg_sample_weight",
+                                        "boundary_sample_weight", "point_sample_weight", "w_occ", "w_rgb", "w_lidar",
+                                        "w_depth", "w_kl", "w_prior", "prior_points", "hq_min_height",
+                                        "hq_max_occlusion", "preview_instances", "mesh_instances", "eval_instances")},
+    **{f"stage1.{k}": _POS for k in ("lr", "encoder_lr", "lr_final_factor", "box_enlarge", "prior_d")},
+    "stage1.crop_size": (lambda v: v >= 8, "must be >= 8"),
+    "stage1.mesh_resolution": (lambda v: v >= 2, "must be >= 2"),
+    "stage2.splits": _NONEMPTY, "stage2.map_size": (lambda v: v >= 2, "must be >= 2"),
+    "stage2.box_enlarge": _POS, "stage2.n_samples": _ATLEAST1, "stage2.batch_instances": _ATLEAST1,
+    "stage2.compression_level": (lambda v: 0 <= v <= 9, "must be in 0..9"), "stage2.panels": _NONNEG,
+    **{f"stage3.{k}": _ATLEAST1 for k in ("epochs", "batch_size", "decoder_channels", "score_channels", "pnp_stride",
+                                          "pnp_proposals", "pnp_iter", "val_every")},
+    **{f"stage3.{k}": _NONNEG for k in ("weight_decay", "jitter_pos", "jitter_scale", "w_mask", "w_nocs", "w_unc",
+                                        "w_score", "size_noise", "num_workers", "prefetch")},
+    **{f"stage3.{k}": _POS for k in ("lr", "enlarge", "pnp_huber_delta")},
+    "stage3.crop_size": (lambda v: v >= 8, "must be >= 8"),
+    "stage3.warmup_frac": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    "stage4.splits": _NONEMPTY, "stage4.fg_threshold": _FRACTION,
+    **{f"stage4.{k}": _ATLEAST1 for k in ("max_points", "num_proposals", "points_per_proposal")},
+    "stage4.num_iter": _NONNEG, "stage4.huber_delta": _POS, "stage4.pictures": _NONNEG,
+    "synth.frames": _ATLEAST1, "synth.workers": _ATLEAST1, "synth.val_fraction": _FRACTION,
+}
+
+
+def check_ranges(cfg: "PipelineConfig") -> None:
+    """Raise ConfigError naming every key of :data:`RANGES` whose value is out of range."""
+    import operator
+    bad = []
+    for key, (ok, what) in RANGES.items():
+        try:
+            v = operator.attrgetter(key)(cfg)
+        except AttributeError:  # a field another version does not have
+            continue
+        if not ok(v):
+            bad.append(f"{key} = {to_plain(v)!r}: {what}")
+    if bad:
+        raise ConfigError("; ".join(bad))
 
 
 def _type_hints(cls) -> dict[str, Any]:
@@ -86,14 +141,19 @@ def _coerce(value: Any, tp: Any, keypath: str, base_dir: Path | None, is_path: b
             raise ConfigError(f"{keypath}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _FLOAT_TEXT.match(value.strip()):
+            return float(value)  # 1e-3, 5E-4: numbers in YAML 1.2, strings for PyYAML (YAML 1.1)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{keypath}: expected a number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{keypath}: expected a string, got {value!r}")
-        if is_path and base_dir is not None and value and not Path(value).expanduser().is_absolute():
-            return str((base_dir / Path(value).expanduser()).resolve())
+        if is_path and value:
+            p = Path(value).expanduser()  # ~/kitti
+            if base_dir is not None and not p.is_absolute():
+                return str((base_dir / p).resolve())
+            return str(p)
         return value
     if tp is Any:
         return value
@@ -113,6 +173,8 @@ def build_dataclass(cls, data: dict, keypath: str = "", base_dir: Path | None = 
         kp = f"{keypath}.{name}" if keypath else name
         if name in data:
             kwargs[name] = _coerce(data[name], hints[name], kp, base_dir, bool(f.metadata.get("path")))
+        elif is_dataclass(hints[name]) and base_dir is not None:
+            kwargs[name] = build_dataclass(hints[name], {}, kp, base_dir)  # its path defaults, resolved
         elif bool(f.metadata.get("path")) and base_dir is not None:
             default = f.default if f.default is not dataclasses.MISSING else None
             if isinstance(default, str):
@@ -165,16 +227,29 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         path = Path(path)
         if not path.exists():
             raise ConfigError(f"{path}: config file not found")
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a folder, expected a YAML config file")
+        raw = path.read_bytes()
         try:
-            data = yaml.safe_load(path.read_text()) or {}
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as e:
+            line = raw[:e.start].count(b"\n") + 1
+            raise ConfigError(f"{path}:{line}: byte 0x{raw[e.start]:02x} is not UTF-8 text (is this a YAML config?)") from None
+        try:
+            data = yaml.safe_load(text) or {}
         except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
+            mark = getattr(e, "problem_mark", None)
+            where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+            what = getattr(e, "problem", None) or str(e).splitlines()[0]
+            raise ConfigError(f"{where}: not valid YAML: {what}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: top level must be a mapping")
         base_dir = path.resolve().parent
     data = apply_overrides(data, list(overrides))
     try:
-        return build_dataclass(PipelineConfig, data, "", base_dir)
+        cfg = build_dataclass(PipelineConfig, data, "", base_dir)
+        check_ranges(cfg)
+        return cfg
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}" if path else str(e)) from None
 

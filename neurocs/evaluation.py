@@ -510,13 +510,24 @@ def _image_blocks(a, off_a, b, off_b, criterion):
     return out, out_off
 
 
-def evaluate_dirs(label_dir, result_dir, frame_ids: list[str] | None = None, current_class: str = "Car",
-                  protocol: str = "python") -> EvalResult:
-    """Evaluate KITTI result files ``result_dir/NNNNNN.txt`` against ``label_dir/NNNNNN.txt``.
+def _type_counts(labels: dict) -> str:
+    from collections import Counter
+    c = Counter(t for lab in labels.values() for t in np.asarray(lab.type).astype(str))
+    return ", ".join(f"{t} {n}" for t, n in c.most_common()) or "none"
 
-    frame_ids=None evaluates every label file; a listed frame without a result file has no detections
-    (one warning with the count). If result_dir holds no .txt file but has a ``data/`` folder, that is used."""
+
+def evaluate_dirs(label_dir, result_dir, frame_ids: list[str] | None = None, current_class: str = "Car",
+                  protocol: str = "python", max_missing_fraction: float = 0.5, log=None) -> EvalResult:
+    """Evaluate KITTI result files ``result_dir/NNNNNN.txt`` (16 columns) against ``label_dir/NNNNNN.txt``.
+
+    frame_ids=None evaluates every label file; an empty list is an error. If result_dir holds no .txt file
+    but has a ``data/`` folder, that is used. A listed frame without a result file has no detections (one
+    warning line with the count, through ``log`` if given, else ``warnings.warn``); more than
+    ``max_missing_fraction`` of the frames without one is an error (the wrong folder, most likely). Labels
+    without a single object of current_class, or result rows none of which is of it, are errors too: they
+    would give an AP of 0 that looks like a figure."""
     label_dir, result_dir = Path(label_dir), Path(result_dir)
+    min_overlaps_for(current_class)  # an unknown class fails before any file is read
     if not label_dir.is_dir():
         raise KittiFormatError(f"{label_dir}: label directory not found")
     if not result_dir.is_dir():
@@ -527,27 +538,62 @@ def evaluate_dirs(label_dir, result_dir, frame_ids: list[str] | None = None, cur
         frame_ids = sorted(p.stem for p in label_dir.glob("*.txt"))
         if not frame_ids:
             raise KittiFormatError(f"{label_dir}: no label files (*.txt)")
-    gt, dt, missing = {}, {}, 0
+    if not frame_ids:
+        raise KittiFormatError(f"{label_dir}: no frames to evaluate (the split lists none)")
+    gt, dt, missing = {}, {}, []
     for fid in tqdm(frame_ids, desc="reading labels", leave=False, disable=True if len(frame_ids) < 500 else None):
         gt[fid] = read_label(label_dir / f"{fid}.txt", result=False)
         rp = result_dir / f"{fid}.txt"
         if rp.exists():
-            dt[fid] = read_label(rp, result=None)
+            dt[fid] = read_label(rp, result=True)
         else:
-            missing += 1
+            missing.append(fid)
+    n = len(frame_ids)
+    if len(missing) > max_missing_fraction * n:
+        found = sorted({str(p.parent.relative_to(result_dir)) for p in result_dir.rglob("*.txt")} - {"."})
+        hint = f"; result files are in the subfolders {', '.join(found[:4])}" if found else ""
+        raise KittiFormatError(f"{result_dir}: {len(missing)} of {n} frames have no result file (e.g. {missing[0]}.txt)"
+                               f"{hint}; if that is right, allow it (eval --allow-missing)")
     if missing:
-        warnings.warn(f"{result_dir}: {missing} of {len(frame_ids)} frames have no result file; "
-                      f"they count as frames without detections")
+        msg = (f"{result_dir}: {len(missing)} of {n} frames have no result file; "
+               f"they count as frames without detections")
+        log(f"warning: {msg}") if log is not None else warnings.warn(msg)
+    cls = current_class.lower()
+    if not any((np.char.lower(np.asarray(lab.type).astype(str)) == cls).any() for lab in gt.values() if len(lab)):
+        raise KittiFormatError(f"{label_dir}: no {current_class} object in the {n} label files (types found: "
+                               f"{_type_counts(gt)}); is --class right?")
+    n_dt = sum(len(lab) for lab in dt.values())
+    if n_dt and not any((np.char.lower(np.asarray(lab.type).astype(str)) == cls).any() for lab in dt.values() if len(lab)):
+        raise KittiFormatError(f"{result_dir}: {n_dt} result rows, none of class {current_class} (types found: "
+                               f"{_type_counts(dt)}); is --class right?")
     return evaluate(gt, dt, current_class=current_class, protocol=protocol)
 
 
 # ------------------------------------------------------------------------------------------ output
+
+def quantisation_note(result: EvalResult) -> str:
+    """One line when a difficulty has 40 or fewer valid GT (or none): its AP40 is then quantised, and the
+    port's get_thresholds (at most one score threshold per true positive) keeps even the GT as results
+    below 100. "" when every difficulty has more."""
+    few = [f"{d} {result.num_valid_gt[d]}" for d in DIFFICULTIES if 0 < result.num_valid_gt.get(d, 0) <= N_SAMPLE_PTS - 1]
+    none = [d for d in DIFFICULTIES if d in result.num_valid_gt and result.num_valid_gt[d] == 0]
+    parts = []
+    if few:
+        parts.append(f"only {', '.join(few)} valid GT: AP40 there is quantised and cannot reach 100 even for "
+                     f"perfect results (the port needs > {N_SAMPLE_PTS - 1} valid GT)")
+    if none:
+        parts.append(f"no valid GT for {', '.join(none)}: its AP is 0 by definition")
+    return ("note: " + "; ".join(parts)) if parts else ""
+
 
 def format_table(result: EvalResult) -> str:
     """Printable table of AP40 and AP11 for both overlap sets."""
     lines = [f"{result.current_class} ({result.protocol} protocol): {result.num_frames} frames, "
              f"{result.num_gt} GT, {result.num_dt} detections; valid GT E/M/H = "
              + "/".join(str(result.num_valid_gt.get(d, 0)) for d in DIFFICULTIES)]
+    note = quantisation_note(result)
+    if note:
+        lines.append(note)
     for g in GROUPS:
         mo = result.min_overlaps.get(g, {})
         for name, table in (("AP40", result.ap40), ("AP11", result.ap11)):

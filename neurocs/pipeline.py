@@ -89,6 +89,8 @@ def parse_stage_selection(text: str, stages: dict[str, StageSpec]) -> list[str]:
         try:
             if "-" in part:
                 a, b = (int(x) for x in part.split("-", 1))
+                if a > b:
+                    raise PipelineError(f"--stages {text!r}: {part!r} runs backwards (write {b}-{a})")
                 nums = range(a, b + 1)
             else:
                 nums = [int(part)]
@@ -98,7 +100,46 @@ def parse_stage_selection(text: str, stages: dict[str, StageSpec]) -> list[str]:
             if n not in by_num:
                 raise PipelineError(f"--stages {text!r}: there is no stage {n} (stages: {sorted(by_num)})")
             chosen.add(by_num[n])
+    if not chosen:
+        raise PipelineError(f"--stages {text!r}: names no stage (use all, 1, 2-4, 1,3)")
     return [n for n in stages if n in chosen]
+
+
+def check_inputs(cfg: PipelineConfig, data: "DataSource", names: list[str]) -> None:
+    """Before the first stage runs: every input path the stages ``names`` will read exists (a typo in
+    dataset.detections must not surface after stages 1-3 have trained). Raises PipelineError naming each."""
+    ds, tr, bad = cfg.dataset, Path(data.root) / "training", []
+    nums = {int(n[5]) for n in names if n.startswith("stage") and n[5:6].isdigit()}
+    if not nums:
+        return
+    if not tr.is_dir() or not any(tr.iterdir()):
+        bad.append(f"{tr}: {'is empty' if tr.is_dir() else 'not found'} (expected image_2/, label_2/, calib/ of a KITTI root)")
+    else:
+        for sub in (ds.image_dir, "label_2", "calib"):
+            if not (tr / sub).is_dir():
+                bad.append(f"{tr / sub}: not found (dataset.image_dir = {ds.image_dir!r})" if sub == ds.image_dir
+                           else f"{tr / sub}: not found")
+        if nums & {1, 2}:
+            masks = tr / (ds.instance_dir if ds.instance_format == "png" else ds.kins_json)
+            if not masks.exists():
+                bad.append(f"{masks}: instance masks not found (dataset.instance_format = {ds.instance_format})")
+    splits = ({ds.train_split} if nums & {1, 2, 3} else set()) | ({ds.val_split} if nums & {3, 4} else set())
+    splits |= set(cfg.stage2.splits) if 2 in nums else set()
+    splits |= set(cfg.stage4.splits) if 4 in nums else set()
+    for sp in sorted(splits):
+        f = Path(data.root) / "ImageSets" / f"{sp}.txt"
+        if not f.is_file():
+            bad.append(f"{f}: split file not found")
+    if 4 in nums:
+        for sp in cfg.stage4.splits:
+            d = Path(data.detections) / sp
+            if not d.is_dir():
+                bad.append(f"{d}: base-detector results not found (dataset.detections = {ds.detections!r}; "
+                           f"expected <detections>/<split>/NNNNNN.txt)")
+    if 3 in nums and cfg.stage3.pretrained and not Path(cfg.stage3.pretrained).is_file():
+        bad.append(f"{cfg.stage3.pretrained}: stage3.pretrained weights not found")
+    if bad:
+        raise PipelineError("input paths of the planned stages are missing, nothing was run:\n  " + "\n  ".join(bad))
 
 
 def resolve_device(name: str) -> str:
@@ -235,6 +276,7 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
     if shard is not None and shard.distributed:
         return _run_sharded(cfg, selection, force, stages, data, log, shard)
     log = log or (lambda s: print(s, file=sys.stderr))
+    real_stages = stages is None  # check_inputs knows what the registered stages read, not what stubs do
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
     D.apply_threads(D.process_threads(cfg.run.num_threads, Shard()))
@@ -242,6 +284,8 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
     data = data or prepare_data(cfg, progress=cfg.run.progress)
     keys = stage_keys(cfg, stages, data.identity)
     store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
+    if real_stages:
+        check_inputs(cfg, data, [n for n in chosen if force or not store.ref(n, keys[n]).is_complete()])
     records: list[StageRunRecord] = []
     for name in chosen:
         spec = stages[name]
@@ -279,6 +323,7 @@ def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[
     main = shard.is_main
     user_log = log or (lambda s: print(s, file=sys.stderr))
     log = user_log if (main or not shard.group) else (lambda s: None)
+    real_stages = stages is None
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
     D.apply_threads(D.process_threads(cfg.run.num_threads, shard))
@@ -294,6 +339,8 @@ def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[
             raise PipelineError("--force with --shard would delete the other shards' parts; use it without --shard")
         data = data or prepare_data(cfg, progress=cfg.run.progress)
     decides = main or not shard.group
+    if real_stages:
+        check_inputs(cfg, data, chosen)  # on every rank (same files, same answer): all stop together
     keys = stage_keys(cfg, stages, data.identity) if decides else {}
     store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
     records: list[StageRunRecord] = []
