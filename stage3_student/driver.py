@@ -17,9 +17,7 @@ Validation (every ``val_every`` epochs), on the val split's GT boxes (no jitter)
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,28 +25,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neurocs import distributed as D
+from neurocs import collective as C
 from neurocs import geometry as geo
+from neurocs.atomic import atomic_torch_save
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.pipeline import StageContext, StageSpec
+from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
 from .data import BatchLoader, CropParams, ImageCache, LabelSet
 from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
 from .model import Student, load_pretrained_backbone
 
-__all__ = ["STAGE", "run", "train_student", "evaluate_student", "exact_label_set", "TrainResult"]
-
-
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+__all__ = ["STAGE", "run", "train_student", "train_step", "evaluate_student", "exact_label_set", "TrainResult",
+           "ShardLoss", "compute_losses", "loss_denominators"]
 
 
 def build_student(sec) -> Student:
@@ -73,49 +62,56 @@ def lr_factor(step: int, total: int, warmup_frac: float) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
 
 
-def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: torch.Generator,
-                   opts: PnPOptions) -> tuple[LossTerms, object]:
-    pred = model(batch.crops)
-    lm = mask_loss(pred.fg_prob, batch.mask)
-    ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid)
-    lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid)
-    ls = torch.zeros((), device=lm.device)
-    if sec.score_head:
-        tg = pnp_on_batch(pred, batch, sec.size_noise, rng, opts, gen)
-        ls = score_loss(model.predict_iou(pred, tg.jac_map), tg.iou)
-    total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
-    return LossTerms(total, lm, ln, lu, ls), pred
+def loss_denominators(batch) -> tuple[float, float, float, float]:
+    """The counts that :mod:`stage3_student.losses` average over, for ``batch``: (pixels, valid NOCS pixels
+    (at least 1), the same, crops) — the mask loss is a mean over pixels, the NOCS and uncertainty losses
+    over valid pixels, the score loss over crops."""
+    valid = max(float(batch.nocs_valid.sum()), 1.0)
+    return float(batch.mask.numel()), valid, valid, float(len(batch.mask))
 
 
 class ShardLoss(torch.nn.Module):
-    """The loss of one DDP rank's rows of a global batch (the student wrapped so that DDP sees one forward).
+    """The loss of one rank's rows of a global batch (the student wrapped so that DDP sees one forward);
+    a single process is a rank of a world of one.
 
     ``forward(batch, normals, gen, dens)`` -> (world * this rank's share of the global total, shares [5] of
-    (total, mask, nocs, unc, score)). Shares use the global denominators ``dens`` [4] = (pixels of the
-    global batch, valid NOCS pixels of the global batch (all-reduced), the same, crops of the global batch),
-    so the shares of all ranks sum to the single-process loss terms and DDP's gradient average is the
-    gradient of the global loss. The PnP of the score targets runs on the rank's rows only, with the rank's
-    rows of the global size-noise draws ``normals``."""
+    (total, mask, nocs, unc, score)). Each term is the function of :mod:`stage3_student.losses` on the
+    rank's rows times (the rank's count / the global count ``dens`` [4], see :func:`loss_denominators`):
+    the shares of all ranks sum to the loss of the global batch, DDP's gradient average is its gradient,
+    and for a world of one every factor is exactly 1. The PnP of the score targets runs on the rank's rows
+    with the rank's rows of the global size-noise draws ``normals`` [rows, 3]."""
 
     def __init__(self, model: Student, sec, opts: PnPOptions, world: int):
         super().__init__()
         self.model, self.sec, self.opts, self.world = model, sec, opts, int(world)
 
-    def forward(self, batch, normals, gen, dens):
+    def terms(self, batch, normals, gen, dens) -> tuple[LossTerms, object]:
+        """(this rank's shares as LossTerms, the prediction)."""
         sec, model = self.sec, self.model
         pred = model(batch.crops)
-        v = batch.nocs_valid.to(pred.nocs.dtype)
-        lm = ((pred.fg_prob - batch.mask) ** 2).sum() / dens[0]
-        ln = (((pred.nocs - batch.nocs) ** 2).sum(-1) * v).sum() / dens[1]
-        err = (pred.nocs.detach() - batch.nocs).abs().mean(-1)
-        lu = ((err * torch.exp(-pred.log_sigma) + pred.log_sigma) * v.to(pred.log_sigma.dtype)).sum() / dens[2]
+        f = torch.tensor(loss_denominators(batch), dtype=dens.dtype, device=dens.device) / dens   # exactly 1 for one rank
+        lm = mask_loss(pred.fg_prob, batch.mask) * f[0]
+        ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid) * f[1]
+        lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid) * f[2]
         ls = torch.zeros((), device=lm.device)
         if sec.score_head:
             tg = pnp_on_batch(pred, batch, sec.size_noise, None, self.opts, gen, normals=normals)
-            iou = model.predict_iou(pred, tg.jac_map)
-            ls = ((iou - tg.iou.to(iou)) ** 2).sum() / dens[3]
+            ls = score_loss(model.predict_iou(pred, tg.jac_map), tg.iou) * f[3]
         total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
-        return self.world * total, torch.stack([total, lm, ln, lu, ls.to(total.dtype)]).detach()
+        return LossTerms(total, lm, ln, lu, ls), pred
+
+    def forward(self, batch, normals, gen, dens):
+        t, _ = self.terms(batch, normals, gen, dens)
+        return self.world * t.total, torch.stack([t.total, t.mask, t.nocs, t.unc, t.score.to(t.total.dtype)]).detach()
+
+
+def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: torch.Generator,
+                   opts: PnPOptions) -> tuple[LossTerms, object]:
+    """The loss terms of one whole batch in one process (:class:`ShardLoss` of a world of one) and the
+    prediction; the score targets' size noise is drawn from rng."""
+    normals = rng.standard_normal((len(batch.mask), 3)) if sec.score_head else None
+    dens = torch.tensor(loss_denominators(batch), device=batch.crops.device)
+    return ShardLoss(model, sec, opts, 1).terms(batch, normals, gen, dens)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -205,123 +201,108 @@ class TrainResult:
 
 
 def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, device: str = "cpu", seed: int = 0,
-                  progress: bool = False, val_sets: dict | None = None, stop_after_epoch: int | None = None,
-                  shard: D.Shard = D.Shard()) -> TrainResult:
+                  progress: bool = False, val_sets: dict | None = None, shard: C.Shard = C.Shard(),
+                  on_progress: ProgressHook | None = None, writers: tuple[MetricsWriter, ...] = ()) -> TrainResult:
     """Train (or resume) the student. val_sets: {prefix: (LabelSet, ImageCache)} evaluated each
-    ``val_every`` epochs. stop_after_epoch simulates a kill after that many epochs (tests).
+    ``val_every`` epochs. on_progress(epoch) runs after each saved epoch (tests raise from it to simulate
+    a kill); writers receive every metrics record (:class:`neurocs.training.TrainingRun`).
 
-    shard: under torchrun (``shard.group``) every rank builds only its rows of each global batch of
-    ``sec.batch_size`` crops and trains through DistributedDataParallel (:class:`ShardLoss`); BatchNorm is
-    synchronized (SyncBatchNorm) on CUDA; on CPU torch has no SyncBatchNorm, so each rank normalizes over
-    its own rows. Rank 0 alone validates and writes checkpoint and metrics; all ranks resume from them."""
+    One loop for one process and for torchrun (``shard.group``): every rank builds only its rows of each
+    global batch of ``sec.batch_size`` crops and computes its share of the loss (:class:`ShardLoss`, through
+    DistributedDataParallel when there are several ranks). BatchNorm is synchronized (SyncBatchNorm) on
+    CUDA; on CPU torch has no SyncBatchNorm, so each rank normalizes over its own rows. Rank 0 alone
+    validates and writes checkpoint and metrics; all ranks resume from them."""
     from tqdm import tqdm
-    work_dir = Path(work_dir)
-    work_dir.mkdir(parents=True, exist_ok=True)
-    ddp = shard.group and shard.distributed
-    main = shard.is_main
+    shard = shard if shard.group else C.Shard()
+    tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seed)
     model = build_student(sec).to(device).to(memory_format=torch.channels_last)
-    if ddp and torch.device(device).type == "cuda":
+    if shard.distributed and torch.device(device).type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
-    params = CropParams.from_config(sec, augment=True)
     steps_per_epoch = max(1, len(labels) // sec.batch_size) if len(labels) >= sec.batch_size else 1
-    total = steps_per_epoch * sec.epochs
-    ck_path = work_dir / "checkpoint.pt"
-    start, history = 0, []
-    if D.broadcast_object(ck_path.exists(), shard):      # rank 0 decides; every rank loads its checkpoint
-        ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+    history: list[dict] = []
+
+    def load(ck: dict) -> int:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
-        start, history = int(ck["epoch"]), list(ck["history"])
-    D.barrier(shard)
-    opts = pnp_options(sec)
-    if ddp:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-        if min(sec.batch_size, len(labels)) < shard.count:
-            raise ValueError(f"stage 3: a batch of {min(sec.batch_size, len(labels))} crops cannot be shared by "
-                             f"{shard.count} processes")
-        core = ShardLoss(model, sec, opts, shard.count)
-        ddp_loss = DDP(core, device_ids=[torch.cuda.current_device()] if torch.device(device).type == "cuda" else None,
-                       find_unused_parameters=True)
-    val_sets = val_sets or {}
+        history[:] = list(ck["history"])
+        return int(ck["epoch"])
+
+    start = tr.resume(load) or 0
+    if min(sec.batch_size, len(labels)) < shard.count:
+        raise ValueError(f"stage 3: a batch of {min(sec.batch_size, len(labels))} crops cannot be shared by "
+                         f"{shard.count} processes")
+    loss_fn = tr.wrap(ShardLoss(model, sec, pnp_options(sec), shard.count), device)
+    val_sets = (val_sets or {}) if shard.is_main else {}          # rank 0 alone validates
     t_start = time.perf_counter()
-    bar = tqdm(total=total, initial=start * steps_per_epoch, desc="stage3 train", disable=not progress)
+    bar = tqdm(total=steps_per_epoch * sec.epochs, initial=start * steps_per_epoch, desc="stage3 train",
+               disable=not progress)
     for epoch in range(start, sec.epochs):
-        model.train()
-        loader = BatchLoader(images, labels, params, sec.batch_size, seed=seed, epoch=epoch, augment=True,
-                             drop_last=True, num_workers=sec.num_workers, prefetch=sec.prefetch,
-                             shard=(shard.index, shard.count) if ddp else (0, 1))
-        rng = np.random.default_rng([seed, epoch, 11])
-        # the PnP proposals of rank r (r > 0) come from a generator of their own
-        gen = torch.Generator().manual_seed(seed * 100003 + epoch + 1_000_003 * shard.index)
-        sums = np.zeros(5)
-        n = 0
-        t0 = time.perf_counter()
-        for k, batch in enumerate(loader):
-            step = epoch * steps_per_epoch + k
-            for g in opt.param_groups:
-                g["lr"] = sec.lr * lr_factor(step, total, sec.warmup_frac)
-            if ddp:
-                vals = _ddp_step(ddp_loss, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard)
-                if not np.isfinite(vals[0]):
-                    raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: {vals.tolist()}")
-                sums += vals
-                n += 1
-                bar.update(1)
-                bar.set_postfix(loss=f"{sums[0] / n:.4f}")
-                continue
-            terms, _ = compute_losses(model, batch.to(device), sec, rng, gen, opts)
-            if not torch.isfinite(terms.total):
-                raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: "
-                                         f"{[float(t) for t in terms]}")
-            opt.zero_grad(set_to_none=True)
-            terms.total.backward()
-            opt.step()
-            sums += np.array([float(t.detach()) for t in terms])
-            n += 1
-            bar.update(1)
-            bar.set_postfix(loss=f"{sums[0] / n:.4f}")
-        dt = time.perf_counter() - t0
-        avg = sums / max(n, 1)
-        rec = {"epoch": epoch + 1, "loss": float(avg[0]), "mask": float(avg[1]), "nocs": float(avg[2]),
-               "unc": float(avg[3]), "score": float(avg[4]), "lr": float(opt.param_groups[0]["lr"]), "seconds": dt,
-               "crops_per_s": n * sec.batch_size / max(dt, 1e-9), "data_wait_frac": loader.wait_s / max(dt, 1e-9)}
-        if ddp:
-            rec["processes"] = shard.count
-        if main and ((epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs):
+        rec = _train_epoch(loss_fn, opt, images, labels, sec, epoch, steps_per_epoch, seed, shard, device, bar)
+        if shard.is_main and ((epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs):
             for prefix, (vl, vi) in val_sets.items():
                 for k2, v in evaluate_student(model, vl, vi, sec, device, sec.val_tta, seed).items():
                     rec[f"{prefix}_{k2}"] = float(v)
         history.append(rec)
-        if main:
-            _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                          "history": history}, ck_path)
-            _atomic_text(work_dir / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
-        D.barrier(shard)
-        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch and epoch + 1 < sec.epochs:
-            bar.close()
-            raise KeyboardInterrupt(f"stage 3: stopped after epoch {epoch + 1} (simulated kill)")
+        tr.log(epoch + 1, {k: v for k, v in rec.items() if k != "epoch"})
+        tr.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+                 "history": history})
+        tr.progress(epoch + 1)
     bar.close()
     model.eval()
     return TrainResult(model, history, time.perf_counter() - t_start, start)
 
 
-def _ddp_step(ddp_loss, opt, batch, global_size: int, rng: np.random.Generator, gen: torch.Generator, sec,
-              shard: D.Shard) -> np.ndarray:
-    """One DDP step on this rank's rows of a global batch of ``global_size`` crops. Every rank draws the
-    global batch's size noise (same rng) and keeps its rows. Returns the global (total, mask, nocs, unc,
-    score) — the all-reduced shares."""
-    a, b = D.shard_range(global_size, shard.index, shard.count)
+def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch: int, steps_per_epoch: int,
+                 seed: int, shard: C.Shard, device: str, bar) -> dict:
+    """One epoch of this rank's rows; returns the epoch record (mean global terms, lr, throughput).
+    The epoch order, augmentation and size noise are functions of (seed, epoch); the PnP proposals of rank
+    r come from a generator of their own."""
+    loss_fn.train()
+    loader = BatchLoader(images, labels, CropParams.from_config(sec, augment=True), sec.batch_size, seed=seed,
+                         epoch=epoch, augment=True, drop_last=True, num_workers=sec.num_workers,
+                         prefetch=sec.prefetch, shard=(shard.index, shard.count))
+    rng = np.random.default_rng([seed, epoch, 11])
+    gen = torch.Generator().manual_seed(seed * 100003 + epoch + 1_000_003 * shard.index)
+    total = steps_per_epoch * sec.epochs
+    sums, n = np.zeros(5), 0
+    t0 = time.perf_counter()
+    for k, batch in enumerate(loader):
+        for g in opt.param_groups:
+            g["lr"] = sec.lr * lr_factor(epoch * steps_per_epoch + k, total, sec.warmup_frac)
+        vals = train_step(loss_fn, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard)
+        if not np.isfinite(vals[0]):
+            raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: {vals.tolist()}")
+        sums += vals
+        n += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{sums[0] / n:.4f}")
+    dt = time.perf_counter() - t0
+    avg = sums / max(n, 1)
+    rec = {"epoch": epoch + 1, "loss": float(avg[0]), "mask": float(avg[1]), "nocs": float(avg[2]),
+           "unc": float(avg[3]), "score": float(avg[4]), "lr": float(opt.param_groups[0]["lr"]), "seconds": dt,
+           "crops_per_s": n * sec.batch_size / max(dt, 1e-9), "data_wait_frac": loader.wait_s / max(dt, 1e-9)}
+    if shard.distributed:
+        rec["processes"] = shard.count
+    return rec
+
+
+def train_step(loss_fn, opt, batch, global_size: int, rng: np.random.Generator, gen: torch.Generator, sec,
+               shard: C.Shard) -> np.ndarray:
+    """One optimizer step on this rank's rows of a global batch of ``global_size`` crops. Every rank draws
+    the global batch's size noise (same rng) and keeps its rows. Returns the global (total, mask, nocs,
+    unc, score): the sum of the ranks' shares."""
+    a, b = C.shard_range(global_size, shard.index, shard.count)
     normals = rng.standard_normal((global_size, 3))[a:b] if sec.score_head else None
     pixels = float(global_size * batch.mask.shape[1] * batch.mask.shape[2])
-    valid = float(D.all_reduce_sum(batch.nocs_valid.sum().double().cpu().reshape(1), shard)[0])
+    valid = float(C.all_reduce_sum(batch.nocs_valid.sum().double().cpu().reshape(1), shard)[0])
     dens = torch.tensor([pixels, max(valid, 1.0), max(valid, 1.0), float(global_size)], device=batch.crops.device)
-    loss, share = ddp_loss(batch, normals, gen, dens)
+    loss, share = loss_fn(batch, normals, gen, dens)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    return D.all_reduce_sum(share.double().cpu(), shard).numpy()
+    return global_terms(share, shard)
 
 
 def run(ctx: StageContext) -> dict:
@@ -342,8 +323,6 @@ def run(ctx: StageContext) -> dict:
                               synthetic=True)
         val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress)
     shard = ctx.shard
-    if not shard.is_main:
-        val_sets = {}                       # rank 0 alone validates
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,
                         progress=ctx.progress, val_sets=val_sets, shard=shard)
     if not shard.is_main:
@@ -352,7 +331,7 @@ def run(ctx: StageContext) -> dict:
             "backbone": sec.backbone, "train_instances": len(labels), "epochs": sec.epochs,
             "labels_file": train_path.name, "key": ctx.key, **res.model.meta}
     res.model.meta = meta
-    _atomic_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
+    atomic_torch_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
     (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
     last = res.history[-1] if res.history else {}
     out = {"train_instances": len(labels), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),

@@ -365,8 +365,16 @@ def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
                        inputs={"stage2_labels": lab}, work_dir=work, key="k3", device="cpu", progress=False)
     # a kill after epoch 1 leaves a checkpoint; the rerun resumes from it
     L = LabelSet.load(lab / "labels_train.h5")
-    with pytest.raises(KeyboardInterrupt):
-        train_student(cfg.stage3, L, ImageCache(root / "training" / "image_2", L.frame_id), work, stop_after_epoch=1)
+    class Killed(Exception):
+        pass
+
+    def kill_after_1(epoch):
+        if epoch == 1:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_student(cfg.stage3, L, ImageCache(root / "training" / "image_2", L.frame_id), work,
+                      on_progress=kill_after_1)
     assert (work / "checkpoint.pt").exists() and len((work / "metrics.jsonl").read_text().splitlines()) == 1
     out = STAGE.run(ctx)
     assert out["resumed_from_epoch"] == 1 and out["epochs"] == 2
