@@ -138,6 +138,8 @@ def check_inputs(cfg: PipelineConfig, data: "DataSource", names: list[str]) -> N
                            f"expected <detections>/<split>/NNNNNN.txt)")
     if 3 in nums and cfg.stage3.pretrained and not Path(cfg.stage3.pretrained).is_file():
         bad.append(f"{cfg.stage3.pretrained}: stage3.pretrained weights not found")
+    if len(bad) == 1:
+        raise PipelineError(f"{bad[0]} (checked before the first stage: nothing was run)")
     if bad:
         raise PipelineError("input paths of the planned stages are missing, nothing was run:\n  " + "\n  ".join(bad))
 
