@@ -28,29 +28,27 @@ and the artifact; a resumed run loads rank 0's checkpoint on every rank.
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 import warnings
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from neurocs import distributed as D
+from neurocs import collective as D
+from neurocs.atomic import atomic_write_bytes
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
-from neurocs.kitti import atomic_write_text
 from neurocs.pipeline import StageContext, StageSpec
+from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 from stage1_shape import train as T
-from stage1_shape.checkpoint import atomic_torch_save, build_shape_model, save_shape_model
+from stage1_shape.checkpoint import build_shape_model, save_shape_model
 from stage1_shape.model import Latents, ShapeModel, extract_mesh, save_mesh_ply
 
-__all__ = ["STAGE", "run", "build_model", "section_loss_weights", "extract_records", "CHECKPOINT", "METRICS"]
+__all__ = ["STAGE", "run", "train", "build_model", "section_loss_weights", "extract_records", "CHECKPOINT", "METRICS"]
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -132,37 +130,22 @@ def extract_records(ds: KittiDataset, sec, progress: bool, desc: str, max_instan
 
 
 # ----------------------------------------------------------------------------------------------------
-# Checkpoints and metrics log
+# Checkpoints
 # ----------------------------------------------------------------------------------------------------
-def _save_checkpoint(path: Path, model, opt, gen: torch.Generator, step: int, acc: dict, sec) -> None:
-    atomic_torch_save({"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                       "generator": gen.get_state(), "log_acc": acc, "section": to_plain(sec)}, path)
+def _checkpoint_state(model, opt, gen: torch.Generator, step: int, acc: dict, sec) -> dict:
+    return {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+            "log_acc": acc, "section": to_plain(sec)}
 
 
-def _load_checkpoint(path: Path, model, opt, gen: torch.Generator, sec, device) -> tuple[int, dict]:
-    try:
-        ck = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # noqa: BLE001
-        raise RuntimeError(f"{path}: unreadable stage-1 checkpoint ({e}); delete it to start over") from None
+def _restore(ck: dict, path: Path, model, opt, gen: torch.Generator, acc: dict, sec) -> int:
     if ck.get("section") != to_plain(sec):
         raise RuntimeError(f"{path}: checkpoint was written with another stage1 config; delete it to start over")
     model.load_state_dict(ck["model"])
     opt.load_state_dict(ck["optimizer"])
     gen.set_state(ck["generator"].cpu())
-    return int(ck["step"]), dict(ck["log_acc"])
-
-
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Keep only metrics lines up to ``step`` (a resumed run rewrites the later ones)."""
-    if not path.exists():
-        return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    atomic_write_text(path, "".join(ln + "\n" for ln in keep))
-
-
-def _append_jsonl(path: Path, rec: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(rec) + "\n")
+    acc.clear()
+    acc.update(ck["log_acc"])
+    return int(ck["step"])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -211,10 +194,10 @@ def write_previews(model, bank, folder: Path, k: int, n_samples: int) -> list[st
         fid, row = bank.refs[i]
         name = f"{j:02d}_{fid}_{row:02d}.png"
         panel = preview_panel(model, bank, i, n_samples)
-        tmp = folder / f".{name}.tmp.png"
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR)):
-            raise OSError(f"could not write preview {tmp}")
-        os.replace(tmp, folder / name)
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise OSError(f"could not encode preview {folder / name}")
+        atomic_write_bytes(folder / name, buf.tobytes())
         names.append(name)
     return names
 
@@ -259,151 +242,142 @@ def _eval_dict(r: T.EvalResult) -> dict:
             "nocs_p90_cm": f(r.nocs_p90_cm), "nocs_pixels": r.nocs_pixels}
 
 
-def run(ctx: StageContext, *, step_hook: Callable[[int], None] | None = None) -> dict:
-    """Train stage 1 in ctx.work_dir (resuming from its checkpoint if present). ``step_hook(step)`` is
-    called after every completed step (tests use it to kill a run)."""
+def run(ctx: StageContext, *, on_progress: ProgressHook | None = None, writers: tuple[MetricsWriter, ...] = ()
+        ) -> dict:
+    """Train stage 1 in ctx.work_dir (resuming from its checkpoint if present), then write the model,
+    previews and meshes and, on the synthetic world, the measurements. ``on_progress(step)`` runs after
+    every completed step (tests raise from it to simulate a kill); ``writers`` receive every metrics record."""
     sec = ctx.section
-    work = Path(ctx.work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    dev = torch.device(ctx.device)
-    seed = int(ctx.cfg.run.seed)
+    t0, c0 = time.time(), time.process_time()
+    bank, counts = _train_bank(ctx)
+    times = {"extract": (time.time() - t0, time.process_time() - c0)}
+    shard = ctx.shard if ctx.shard.group else D.Shard()
+    tr = TrainingRun(ctx.work_dir, shard, step_key="step", on_progress=on_progress, writers=writers)
+    t1, c1 = time.time(), time.process_time()
+    model, resumed_from, rays_done = train(ctx, bank, tr)
+    times["train"] = (time.time() - t1, time.process_time() - c1)
+    if not shard.is_main:       # rank 0 alone writes the model, previews, meshes and measurements
+        return {"rank": shard.index, "train_seconds": round(times["train"][0], 2)}
+    t2 = time.time()
+    metrics = _write_outputs(ctx, model, bank, counts, resumed_from, tr)
+    if ctx.data.synthetic:
+        metrics.update(_measure(ctx, model, bank))
+        tr.log(sec.steps, {"eval_train": metrics["eval_train"], "eval_val": metrics.get("eval_val")})
+    metrics["seconds"] = {"extract": round(times["extract"][0], 2), "train": round(times["train"][0], 2),
+                          "export_eval": round(time.time() - t2, 2), "total": round(time.time() - t0, 2)}
+    # CPU seconds of this process (all threads): on a shared machine, wall / CPU shows the contention
+    metrics["cpu_seconds"] = {"extract": round(times["extract"][1], 2), "train": round(times["train"][1], 2),
+                              "total": round(time.process_time() - c0, 2)}
+    if times["train"][0] > 0 and resumed_from is None:
+        metrics["train_rays_per_s"] = round(rays_done / times["train"][0], 1)
+    tr.finish()        # the artifact keeps model.pt; the resumable state is not needed
+    return metrics
+
+
+def _train_bank(ctx: StageContext) -> tuple[T.InstanceBank, dict]:
+    """1. Extract every usable instance of the train split into the in-memory bank."""
+    sec = ctx.section
     weights = section_loss_weights(sec)
     uses_lidar, uses_depth = weights.lidar != 0.0, weights.depth != 0.0
-    t0, c0 = time.time(), time.process_time()
-
-    # 1. extraction
     ds = KittiDataset(ctx.data.root, ctx.cfg.dataset.train_split, ctx.cfg.dataset,
                       load_lidar=uses_lidar, load_depth=uses_depth, synthetic=ctx.data.synthetic)
     recs, counts = extract_records(ds, sec, ctx.progress, "stage1 extract train")
     if not recs:
         raise RuntimeError(f"stage1: no usable instances in {ctx.data.root} split {ctx.cfg.dataset.train_split}")
-    bank = T.pack_bank(recs, dev, use_lidar=uses_lidar, use_depth=uses_depth, fg_weight=sec.fg_sample_weight,
-                       boundary_weight=sec.boundary_sample_weight, point_weight=sec.point_sample_weight)
-    del recs
-    t_extract, c_extract = time.time() - t0, time.process_time() - c0
+    bank = T.pack_bank(recs, torch.device(ctx.device), use_lidar=uses_lidar, use_depth=uses_depth,
+                       fg_weight=sec.fg_sample_weight, boundary_weight=sec.boundary_sample_weight,
+                       point_weight=sec.point_sample_weight)
+    return bank, counts
 
-    # 2. training
+
+def train(ctx: StageContext, bank: T.InstanceBank, tr: TrainingRun) -> tuple[ShapeModel, int | None, int]:
+    """2. The training loop (one process = a world of one; under torchrun each rank computes its share of
+    every global batch, :func:`stage1_shape.train.training_step_shard`). Returns (model, the step it
+    resumed from or None, rays rendered by this call)."""
+    sec, dev, seed = ctx.section, torch.device(ctx.device), int(ctx.cfg.run.seed)
+    weights = section_loss_weights(sec)
     model = build_model(sec, seed).to(dev)
     opt = _make_optimizer(model, sec)
     gen = torch.Generator(device=dev)
     gen.manual_seed(seed)
-    ck_path, log_path = work / CHECKPOINT, work / METRICS
-    step, acc = 0, {"n": 0}
-    resumed_from = None
-    shard = ctx.shard
-    ddp = shard.group and shard.distributed      # torchrun: DDP over the ranks (neurocs.distributed)
-    main = shard.is_main
-    if D.broadcast_object(ck_path.exists(), shard):   # rank 0 decides; every rank loads rank 0's checkpoint
-        step, acc = _load_checkpoint(ck_path, model, opt, gen, sec, dev)
-        resumed_from = step
-        if main:
-            _truncate_metrics(log_path, step)
-    elif main and log_path.exists():
-        log_path.unlink()
-    D.barrier(shard)
-    if ddp:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-        core = T.ShardStep(model, weights, sec.n_samples, sec.prior_d, shard.count)
-        # find_unused_parameters: a rank whose share has no high-quality instance gives the basis grids no
-        # gradient at all (undefined, not zero), exactly like a single-process batch without one
-        ddp_step = DDP(core, device_ids=[torch.cuda.current_device()] if dev.type == "cuda" else None,
-                       find_unused_parameters=True)
-        w_vec = torch.tensor([getattr(weights, k) for k in core.names], dtype=torch.float64)
+    acc: dict = {"n": 0}
+    resumed_from = tr.resume(lambda ck: _restore(ck, tr.checkpoint_path, model, opt, gen, acc, sec), map_location=dev)
+    step = resumed_from or 0
+    core = T.ShardStep(model, weights, sec.n_samples, sec.prior_d, tr.shard.count)
+    step_fn = tr.wrap(core, dev)
     model.train()
-    t1, c1 = time.time(), time.process_time()
-    rays_done = 0
+    t1, rays_done = time.time(), 0
     bar = tqdm(total=sec.steps, initial=step, desc="stage1 train", disable=not ctx.progress, unit="step")
     while step < sec.steps:
         f = _set_lr(opt, sec, step)
-        if ddp:
-            loss_t, share, names, rays = T.training_step_shard(
-                ddp_step, core, bank, instances_per_batch=sec.instances_per_batch,
-                rays_per_instance=sec.rays_per_instance, prior_points=sec.prior_points, generator=gen,
-                rank=shard.index)
-            opt.zero_grad(set_to_none=True)
-            loss_t.backward()
-            opt.step()
-            glob = D.all_reduce_sum(share.double().cpu(), shard)          # the global unweighted terms
-            res = T.StepResult(loss_t, {k: float(v) for k, v in zip(names, glob)}, rays)
-            loss = float((glob * w_vec).sum())
-        else:
-            res = T.training_step(model, bank, weights, instances_per_batch=sec.instances_per_batch,
-                                  rays_per_instance=sec.rays_per_instance, n_samples=sec.n_samples,
-                                  prior_points=sec.prior_points, prior_d=sec.prior_d, generator=gen)
-            opt.zero_grad(set_to_none=True)
-            res.loss.backward()
-            opt.step()
-            loss = float(res.loss.detach())
+        loss_t, share, names, rays = T.training_step_shard(
+            step_fn, core, bank, instances_per_batch=sec.instances_per_batch, rays_per_instance=sec.rays_per_instance,
+            prior_points=sec.prior_points, generator=gen, rank=tr.shard.index)
+        opt.zero_grad(set_to_none=True)
+        loss_t.backward()
+        opt.step()
+        glob = global_terms(share, tr.shard)                 # the global weighted total and unweighted terms
+        loss, terms = float(glob[0]), {k: float(v) for k, v in zip(names, glob[1:])}
         step += 1
-        rays_done += res.rays
+        rays_done += rays
         if not math.isfinite(loss):
-            raise FloatingPointError(f"stage1: loss is {loss} at step {step} (terms {res.terms})")
+            raise FloatingPointError(f"stage1: loss is {loss} at step {step} (terms {terms})")
         acc["n"] = acc.get("n", 0) + 1
         acc["loss"] = acc.get("loss", 0.0) + loss
-        for k, v in res.terms.items():
+        for k, v in terms.items():
             acc[k] = acc.get(k, 0.0) + v
         if step % sec.log_every == 0 or step == sec.steps:
             n = acc.pop("n")
-            rec = {"step": step, "lr_factor": round(f, 6), **{k: v / n for k, v in acc.items()}}
             el = time.time() - t1
-            rec["rays_per_s"] = round(rays_done / el, 1) if el > 0 else None
-            if main:
-                _append_jsonl(log_path, rec)
+            tr.log(step, {"lr_factor": round(f, 6), **{k: v / n for k, v in acc.items()},
+                          "rays_per_s": round(rays_done / el, 1) if el > 0 else None})
             acc = {"n": 0}
-        if main and (step % sec.checkpoint_every == 0 or step == sec.steps):
-            _save_checkpoint(ck_path, model, opt, gen, step, acc, sec)
+        if step % sec.checkpoint_every == 0 or step == sec.steps:
+            tr.save(_checkpoint_state(model, opt, gen, step, acc, sec))
         bar.update(1)
         if step % 5 == 0:
-            bar.set_postfix(loss=f"{loss:.4f}", **{k: f"{v:.4f}" for k, v in res.terms.items() if k in ("occ", "rgb")})
-        if step_hook is not None:
-            step_hook(step)
+            bar.set_postfix(loss=f"{loss:.4f}", **{k: f"{v:.4f}" for k, v in terms.items() if k in ("occ", "rgb")})
+        tr.progress(step)
     bar.close()
-    t_train, c_train = time.time() - t1, time.process_time() - c1
-    if not main:       # rank 0 alone writes the model, previews, meshes and measurements
-        return {"rank": shard.index, "train_seconds": round(t_train, 2)}
+    return model, resumed_from, rays_done
 
-    # 3. model, previews, meshes
-    t2 = time.time()
+
+def _write_outputs(ctx: StageContext, model: ShapeModel, bank: T.InstanceBank, counts: dict,
+                   resumed_from: int | None, tr: TrainingRun) -> dict:
+    """3. model.pt, previews and meshes; returns the artifact's metrics so far."""
+    sec, work = ctx.section, Path(ctx.work_dir)
     model.eval()
     meta = {"crop_size": sec.crop_size, "box_enlarge": sec.box_enlarge, "n_samples": sec.eval_n_samples,
             "train_n_samples": sec.n_samples, "ray_max_side": sec.ray_max_side, "variant": sec.variant,
             "steps": sec.steps, "encoder_input": "stage1_shape.encoder_input.encoder_input (RGB/255 + visible mask)",
-            "stage_key": ctx.key, "seed": seed}
+            "stage_key": ctx.key, "seed": int(ctx.cfg.run.seed)}
     save_shape_model(work / "model.pt", model, meta)
     previews = write_previews(model, bank, work / "previews", sec.preview_instances, sec.eval_n_samples)
     meshes = write_meshes(model, bank, work / "meshes", sec.mesh_instances, sec.mesh_resolution, sec.mesh_threshold)
-
-    # 4. measurements on the synthetic world
     metrics: dict = {"instances": bank.num_instances, "pixels": bank.num_pixels,
                      "hq_instances": int(bank.hq.sum()), "skipped_empty_mask": counts["empty_mask"],
                      "skipped_no_ray": counts["no_ray"], "steps": sec.steps, "variant": sec.variant,
-                     "active_losses": weights.active(), "resumed_from_step": resumed_from,
+                     "active_losses": section_loss_weights(sec).active(), "resumed_from_step": resumed_from,
                      "previews": len(previews), "mesh_triangles": meshes}
-    if shard.distributed:
-        metrics["processes"] = shard.count
-    last = [json.loads(ln) for ln in log_path.read_text().splitlines() if ln.strip()] if log_path.exists() else []
+    if tr.shard.distributed:
+        metrics["processes"] = tr.shard.count
+    last = tr.records()
     if last:
         metrics["final"] = {k: v for k, v in last[-1].items() if k != "step"}
-    if ctx.data.synthetic:
-        metrics["eval_train"] = _eval_dict(T.evaluate_bank(model, bank, sec.eval_n_samples, sec.eval_instances))
-        del bank
-        vds = KittiDataset(ctx.data.root, ctx.cfg.dataset.val_split, ctx.cfg.dataset, load_lidar=False,
-                           load_depth=False, synthetic=True)
-        vrecs, _ = extract_records(vds, sec, ctx.progress, "stage1 extract val", sec.eval_instances)
-        if vrecs:
-            vbank = T.pack_bank(vrecs, dev, use_lidar=False, use_depth=False)
-            metrics["eval_val"] = _eval_dict(T.evaluate_bank(model, vbank, sec.eval_n_samples))
-        _append_jsonl(log_path, {"step": sec.steps, "eval_train": metrics["eval_train"],
-                                 "eval_val": metrics.get("eval_val")})
-    metrics["seconds"] = {"extract": round(t_extract, 2), "train": round(t_train, 2),
-                          "export_eval": round(time.time() - t2, 2), "total": round(time.time() - t0, 2)}
-    # CPU seconds of this process (all threads): on a shared machine, wall / CPU shows the contention
-    metrics["cpu_seconds"] = {"extract": round(c_extract, 2), "train": round(c_train, 2),
-                              "total": round(time.process_time() - c0, 2)}
-    if t_train > 0 and resumed_from is None:
-        metrics["train_rays_per_s"] = round(rays_done / t_train, 1)
-    ck_path.unlink(missing_ok=True)        # the artifact keeps model.pt; the resumable state is not needed
     return metrics
+
+
+def _measure(ctx: StageContext, model: ShapeModel, bank: T.InstanceBank) -> dict:
+    """4. On the synthetic world: occupancy IoU and exact-NOCS error on training and held-out val instances."""
+    sec = ctx.section
+    out = {"eval_train": _eval_dict(T.evaluate_bank(model, bank, sec.eval_n_samples, sec.eval_instances))}
+    vds = KittiDataset(ctx.data.root, ctx.cfg.dataset.val_split, ctx.cfg.dataset, load_lidar=False,
+                       load_depth=False, synthetic=True)
+    vrecs, _ = extract_records(vds, sec, ctx.progress, "stage1 extract val", sec.eval_instances)
+    if vrecs:
+        vbank = T.pack_bank(vrecs, torch.device(ctx.device), use_lidar=False, use_depth=False)
+        out["eval_val"] = _eval_dict(T.evaluate_bank(model, vbank, sec.eval_n_samples))
+    return out
 
 
 STAGE = StageSpec(name="stage1_shape", number=1, section="stage1", inputs=lambda cfg: (), run=run,

@@ -106,9 +106,14 @@ def make_kins_root(root: Path, n_images: int, per_image: int = 8, generation: st
                     truth["low_iou"] += 1
                 else:
                     truth["with_mask"] += 1
+        # a 3D box roughly behind each 2D box: bottom centre under the box centre at depth z, height from the box
+        f, cu, cv = P2[0, 0], P2[0, 2], P2[1, 2]
+        bb = np.array([r[1] for r in rows]).reshape(-1, 4)
+        zz = np.array([r[2] for r in rows])
+        loc = np.stack([((bb[:, 0] + bb[:, 2]) / 2 - cu) * zz / f, (bb[:, 3] - cv) * zz / f, zz], 1)
+        dims = np.stack([(bb[:, 3] - bb[:, 1]) * zz / f, np.full(len(rows), 1.6), (bb[:, 2] - bb[:, 0]) * zz / f], 1)
         L = kitti.Labels.from_arrays([r[0] for r in rows], [0.0] * len(rows), [0] * len(rows), [0.0] * len(rows),
-                                     [r[1] for r in rows], [[1.5, 1.6, 3.9]] * len(rows),
-                                     [[0.0, 1.6, r[2]] for r in rows], [0.0] * len(rows))
+                                     bb, dims, loc, [0.0] * len(rows))
         kitti.write_label(tr / "label_2" / f"{fid}.txt", L)
     cats = [{"id": i, "name": n, "supercategory": ""} for i, n in kins.KINS_CATEGORIES.items()]
     path = tr / "kins" / "instances.json"
@@ -183,3 +188,30 @@ def test_scale_wrong_frame_link_stops_with_the_file_named(tmp_path):
     ds = KittiDataset(tmp_path, "all", _cfg(), load_lidar=False)
     with pytest.raises(kitti.KittiFormatError, match=r"instances.json: only 0 of \d+ Car rows .* images\[\]\.file_name"):
         ds.frame("000000")
+
+
+def test_stage1_metrics_hold_the_mask_counts(tmp_path):
+    """A tiny stage-1 run on a generated KINS root writes the train split's mask counts into its metrics."""
+    from neurocs.config import load_config
+    from neurocs.pipeline import DataSource, StageContext
+    from stage1_shape.driver import run
+    make_kins_root(tmp_path / "k", n_images=16, drop_frames=2, vertices=8)
+    kins.clear_cache()
+    tiny = ["stage1.levels=[4, 8]", "stage1.num_bases=2", "stage1.hidden=16", "stage1.encoder_width=8",
+            "stage1.crop_size=16", "stage1.ray_max_side=16", "stage1.n_samples=8", "stage1.rays_per_instance=16",
+            "stage1.instances_per_batch=3", "stage1.prior_points=32", "stage1.steps=2", "stage1.log_every=1",
+            "stage1.checkpoint_every=2", "stage1.preview_instances=1", "stage1.mesh_instances=1",
+            "stage1.mesh_resolution=8", "stage1.mesh_threshold=0.5", "stage1.variant=M", "run.progress=false",
+            "dataset.kind=kitti", "dataset.instance_format=kins", "dataset.depth_dir=''"]
+    cfg = load_config(None, tiny)
+    ds = KittiDataset(tmp_path / "k", "train", cfg.dataset)
+    with pytest.warns(UserWarning, match="have a KINS mask"):
+        want = dict(ds.check_masks())
+    ctx = StageContext(cfg=cfg, section=cfg.stage1, data=DataSource(tmp_path / "k", tmp_path / "k" / "det", "t", False),
+                       inputs={}, work_dir=tmp_path / "work", key="test", device="cpu", progress=False)
+    with pytest.warns(UserWarning, match="have a KINS mask"):
+        metrics = run(ctx)
+    got = metrics["masks"]
+    assert got["rows"] == want["rows"] > got["with_mask"] == want["with_mask"] > 0
+    assert got["no_frame"] == want["no_frame"] > 0 and got["low_iou"] == want["low_iou"] > 0
+    assert metrics["instances"] <= got["with_mask"]
