@@ -54,6 +54,14 @@ def _ap(eval_json: dict, split: str, variant: str) -> float | None:
         return None
 
 
+def _counts(eval_json: dict, split: str, variant: str) -> dict | None:
+    """How many detections took the variant's own (PnP) box and how many kept the detector's, and why."""
+    try:
+        return dict(eval_json[split][variant]["counts"])
+    except (KeyError, TypeError):
+        return None
+
+
 def _metrics(recs, stage: str) -> dict:
     """The metrics a stage's run record carries (the ones its manifest.json holds)."""
     return next((r.metrics for r in recs if r.name == stage), {}) or {}
@@ -110,6 +118,8 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
             "overrides": list(row.overrides + extra), "seed": cfg.run.seed,
             "pnp": _ap(ev, split, row.variant), "pnp_fusion": _ap(ev, split, row.variant + "_fusion"),
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
+            "hybrid_iou": _ap(ev, split, "hybrid_iou"), "pnp_counts": _counts(ev, split, row.variant),
+            "hybrid_counts": _counts(ev, split, "hybrid_iou"),
             **_label_and_student_quality(recs, cfg.dataset.train_split),
             "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
         }
@@ -167,13 +177,17 @@ def verdicts(results: dict) -> dict[str, str]:
 def format_markdown(results: dict) -> str:
     v = verdicts(results)
     lines = ["| row | setting | labels: median cm (mask labelled) | student: median cm | "
-             "AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | paper's direction here |",
-             "|---|---|---|---|---|---|---|"]
+             "AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | PnP box / detector box | "
+             "hybrid_iou (PnP box / detector box) | paper's direction here |",
+             "|---|---|---|---|---|---|---|---|---|"]
     f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    cnt = lambda c: "–" if not c else f"{c['pnp']} / {c['detector']}"  # noqa: E731
     for name, r in results.items():
         lab = "–" if r.get("labels_cm") is None else f"{r['labels_cm']:.1f} ({100 * r['labels_coverage']:.0f} %)"
         stu = "–" if r.get("student_cm") is None else f"{r['student_cm']:.1f}"
-        lines.append(f"| {name} | {r['title']} | {lab} | {stu} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | {v[name]} |")
+        hyb = "–" if r.get("hybrid_iou") is None else f"{r['hybrid_iou']:.2f} ({cnt(r.get('hybrid_counts'))})"
+        lines.append(f"| {name} | {r['title']} | {lab} | {stu} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | "
+                     f"{cnt(r.get('pnp_counts'))} | {hyb} | {v[name]} |")
     any_row = next(iter(results.values()), None)
     if any_row:
         lines.append(f"\nBase detector: {f(any_row['base'])}; oracle-NOCS PnP + fusion (bound): "

@@ -50,7 +50,10 @@ def test_ablation_verdicts():
     md = A.format_markdown(res)
     assert "| noKL | k | – | – | 9.00 | 13.00 |" in md and "Base detector: 5.00" in md
     res["noKL"].update(labels_cm=6.25, labels_coverage=0.981, student_cm=24.04)
-    assert "| noKL | k | 6.2 (98 %) | 24.0 | 9.00 | 13.00 |" in A.format_markdown(res)
+    assert "| noKL | k | 6.2 (98 %) | 24.0 | 9.00 | 13.00 | – | – |" in A.format_markdown(res)
+    res["noKL"].update(pnp_counts={"pnp": 400, "detector": 54}, hybrid_iou=14.5,
+                       hybrid_counts={"pnp": 200, "detector": 254})
+    assert "| 9.00 | 13.00 | 400 / 54 | 14.50 (200 / 254) |" in A.format_markdown(res)
     with pytest.raises(ValueError, match="unknown ablation rows"):
         A.run_ablation(None, [], ["nope"])
 
