@@ -261,7 +261,9 @@ def run(ctx: StageContext, *, on_progress: ProgressHook | None = None, writers: 
     t2 = time.time()
     metrics = _write_outputs(ctx, model, bank, counts, resumed_from, tr)
     if ctx.data.synthetic:
-        metrics.update(_measure(ctx, model, bank))
+        metrics["eval_train"] = _eval_dict(T.evaluate_bank(model, bank, sec.eval_n_samples, sec.eval_instances))
+        del bank                 # free the training bank before the val split is extracted
+        metrics.update(_measure_val(ctx, model))
         tr.log(sec.steps, {"eval_train": metrics["eval_train"], "eval_val": metrics.get("eval_val")})
     metrics["seconds"] = {"extract": round(times["extract"][0], 2), "train": round(times["train"][0], 2),
                           "export_eval": round(time.time() - t2, 2), "total": round(time.time() - t0, 2)}
@@ -367,10 +369,10 @@ def _write_outputs(ctx: StageContext, model: ShapeModel, bank: T.InstanceBank, c
     return metrics
 
 
-def _measure(ctx: StageContext, model: ShapeModel, bank: T.InstanceBank) -> dict:
-    """4. On the synthetic world: occupancy IoU and exact-NOCS error on training and held-out val instances."""
+def _measure_val(ctx: StageContext, model: ShapeModel) -> dict:
+    """4. On the synthetic world: occupancy IoU and exact-NOCS error on held-out val instances."""
     sec = ctx.section
-    out = {"eval_train": _eval_dict(T.evaluate_bank(model, bank, sec.eval_n_samples, sec.eval_instances))}
+    out = {}
     vds = KittiDataset(ctx.data.root, ctx.cfg.dataset.val_split, ctx.cfg.dataset, load_lidar=False,
                        load_depth=False, synthetic=True)
     vrecs, _ = extract_records(vds, sec, ctx.progress, "stage1 extract val", sec.eval_instances)

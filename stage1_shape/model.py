@@ -310,14 +310,17 @@ class ShapeModel(nn.Module):
                 + list(self.color_mlp.parameters()))
 
     # -- encoder -----------------------------------------------------------------------------------
-    def encode(self, crops: Tensor, sample: bool, generator: torch.Generator | None = None) -> Latents:
+    def encode(self, crops: Tensor, sample: bool, generator: torch.Generator | None = None,
+               eps: Tensor | None = None) -> Latents:
         """crops: [I, 4, S, S] (RGB in [0, 1] + visible mask). sample=True: reparameterized draw
-        ``z = mu + exp(logvar / 2) * eps`` (training); False: z = mu (inference)."""
+        ``z = mu + exp(logvar / 2) * eps`` (training), eps [2, I, B] (shape, colour) drawn from generator
+        unless given; False: z = mu (inference)."""
         if crops.dim() != 4 or crops.shape[1] != 4:
             raise ValueError(f"crops must be [I, 4, S, S] (RGB + mask), got {tuple(crops.shape)}")
         mu_s, lv_s, mu_c, lv_c = self.encoder(crops)
         if sample:
-            eps = torch.randn((2,) + mu_s.shape, device=mu_s.device, dtype=mu_s.dtype, generator=generator)
+            if eps is None:
+                eps = torch.randn((2,) + mu_s.shape, device=mu_s.device, dtype=mu_s.dtype, generator=generator)
             z_s = mu_s + torch.exp(0.5 * lv_s) * eps[0]
             z_c = mu_c + torch.exp(0.5 * lv_c) * eps[1]
         else:

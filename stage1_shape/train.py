@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry as geo
+from neurocs.collective import shard_range
 from neurocs.dataset import InstanceView, crop_pixel_centres, crop_resize
 from stage1_shape import losses as L
 from stage1_shape.encoder_input import encoder_input
@@ -50,7 +51,7 @@ __all__ = [
     "LOSS_NAMES", "LossWeights", "loss_weights", "ray_grid_hw", "crop_rays", "lidar_targets",
     "InstanceRecord", "extract_instance", "InstanceBank", "pack_bank", "sample_rays", "StepResult",
     "training_step", "render_with_points", "render_full", "EvalResult", "evaluate_bank", "is_high_quality",
-    "GlobalBatch", "draw_global_batch", "ShardStep", "term_names", "training_step_shard",
+    "GlobalBatch", "draw_global_batch", "ShardStep", "term_names", "term_counts", "training_step_shard",
 ]
 
 LOSS_NAMES = ("occ", "rgb", "lidar", "depth", "kl", "prior")
@@ -343,18 +344,18 @@ def sample_rays(bank: InstanceBank, inst: Tensor, rays_per_instance: int, genera
 # One training step
 # ----------------------------------------------------------------------------------------------------
 def render_with_points(model: ShapeModel, lat: Latents, origins: Tensor, dirs: Tensor, n_samples: int,
-                       generator: torch.Generator | None, update_bases: Tensor | None, extra_pts: Tensor | None
-                       ) -> tuple[RenderOutput, Tensor | None]:
-    """:func:`stage1_shape.render.render_instances` (stratified) plus the density at extra points
-    [I, Q, 3] (the dense prior's) in the *same* model query, so every instance's deformed grids are formed
-    once per step. Returns (RenderOutput [I, R], sigma [I, Q] or None). Same result as the two separate
-    calls (tested)."""
+                       generator: torch.Generator | None, update_bases: Tensor | None, extra_pts: Tensor | None,
+                       offsets: Tensor | None = None) -> tuple[RenderOutput, Tensor | None]:
+    """:func:`stage1_shape.render.render_instances` (stratified, offsets [I, R, S] drawn from generator
+    unless given) plus the density at extra points [I, Q, 3] (the dense prior's) in the *same* model
+    query, so every instance's deformed grids are formed once per step. Returns (RenderOutput [I, R],
+    sigma [I, Q] or None). Same result as the two separate calls (tested)."""
     if extra_pts is None:
         return render_instances(model, lat, origins, dirs, n_samples=n_samples, stratified=True,
-                                generator=generator, update_bases=update_bases), None
+                                generator=generator, update_bases=update_bases, offsets=offsets), None
     I, R, _ = origins.shape
     near, far, hit = ray_cube_intersection(origins, dirs)
-    t, delta = sample_along_rays(near, far, n_samples, True, generator)                       # [I, R, S]
+    t, delta = sample_along_rays(near, far, n_samples, True, generator, offsets)               # [I, R, S]
     pts = origins[:, :, None, :] + t[..., None] * dirs[:, :, None, :]                          # [I, R, S, 3]
     allp = torch.cat([pts.reshape(I, R * n_samples, 3), extra_pts], 1)
     sigma, rgb = model.query(allp, lat, update_bases)
@@ -372,31 +373,14 @@ class StepResult(NamedTuple):
 def training_step(model: ShapeModel, bank: InstanceBank, weights: LossWeights, *, instances_per_batch: int,
                   rays_per_instance: int, n_samples: int, prior_points: int, prior_d: float,
                   generator: torch.Generator | None) -> StepResult:
-    """Sample instances and rays, encode z (reparameterized), render with stratified samples, and return
-    the weighted loss. Basis grids get gradients only from high-quality instances."""
-    dev = bank.dirs.device
-    N = bank.num_instances
-    I = min(instances_per_batch, N)
-    inst = torch.randperm(N, generator=generator, device=dev)[:I]
-    pix = sample_rays(bank, inst, rays_per_instance, generator)                       # [I, R]
-    lat = model.encode(bank.crops[inst], sample=True, generator=generator)
-    upd = bank.hq[inst]
-    origins = bank.origin[inst][:, None, :].expand(I, rays_per_instance, 3)
-    prior_pts = L.random_cube_points(I, prior_points, generator=generator, device=dev) if weights.prior else None
-    out, prior_sigma = render_with_points(model, lat, origins, bank.dirs[pix], n_samples, generator, upd, prior_pts)
-    occ_t = bank.occ[pix]
-    fg = occ_t == 1
-    terms: dict[str, Tensor] = {"occ": L.occupancy_loss(out.occupancy, occ_t), "rgb": L.rgb_loss(out.rgb, bank.rgb[pix], fg)}
-    if weights.lidar:
-        terms["lidar"] = L.nocs_loss(out.nocs, bank.lidar_nocs[pix], bank.lidar_valid[pix] & fg)
-    if weights.depth:
-        terms["depth"] = L.nocs_loss(out.nocs, bank.depth_nocs[pix], bank.depth_valid[pix] & fg)
-    if weights.kl:
-        terms["kl"] = L.kl_loss(lat.mu_shape, lat.logvar_shape) + L.kl_loss(lat.mu_color, lat.logvar_color)
-    if weights.prior:
-        terms["prior"] = L.dense_prior_loss(prior_sigma, prior_d)
-    loss = sum(getattr(weights, k) * v for k, v in terms.items())
-    return StepResult(loss, {k: float(v.detach()) for k, v in terms.items()}, I * rays_per_instance)
+    """One step of one process: :func:`training_step_shard` for a world of one. Samples instances and
+    rays, encodes z (reparameterized), renders with stratified samples, and returns the weighted loss.
+    Basis grids get gradients only from high-quality instances."""
+    core = ShardStep(model, weights, n_samples, prior_d, 1)
+    loss, terms, names, rays = training_step_shard(core, core, bank, instances_per_batch=instances_per_batch,
+                                                   rays_per_instance=rays_per_instance, prior_points=prior_points,
+                                                   generator=generator, rank=0)
+    return StepResult(loss, {k: float(v) for k, v in zip(names, terms[1:])}, rays)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -429,13 +413,14 @@ def draw_global_batch(bank: InstanceBank, num_bases: int, weights: LossWeights, 
 
 
 class ShardStep(torch.nn.Module):
-    """The loss of one rank's instances [a, b) of a global batch, as a module for DistributedDataParallel.
+    """The loss of one rank's instances [a, b) of a global batch, as a module for DistributedDataParallel
+    (a single process is the one rank of a world of one).
 
     ``forward`` returns (loss, terms): loss = world * (this rank's share of the global weighted loss), so
-    DDP's gradient average over ranks is the gradient of the global loss; terms [T] = this rank's share
-    of each unweighted term (sum over ranks = the single-process term). Shares use the *global*
-    denominators (e.g. the known pixels of the whole batch), which every rank computes from the global
-    draws without communication."""
+    DDP's gradient average over ranks is the gradient of the global loss; terms [1 + T] = this rank's
+    share of the weighted total and of each unweighted term (sum over ranks = the global values). Each term
+    is the function of :mod:`stage1_shape.losses` on the rank's rows times (the rank's count / the global
+    count ``dens``, see :func:`term_counts`); for a world of one every factor is exactly 1."""
 
     def __init__(self, model: ShapeModel, weights: LossWeights, n_samples: int, prior_d: float, world: int):
         super().__init__()
@@ -447,37 +432,38 @@ class ShardStep(torch.nn.Module):
                 depth_t, depth_v, dens: Tensor):
         """Shapes of the rank's n instances: crops [n, 4, S, S], eps [2, n, B], origins / dirs [n, R, 3],
         offsets [n, R, S], prior_pts [n, Q, 3] or None, upd [n] bool, targets [n, R(, 3)], dens [T]."""
-        model, weights, n_samples, prior_d = self.model, self.weights, self.n_samples, self.prior_d
-        names, world = self.names, self.world
-        mu_s, lv_s, mu_c, lv_c = model.encoder(crops)
-        z_s = mu_s + torch.exp(0.5 * lv_s) * eps[0]
-        z_c = mu_c + torch.exp(0.5 * lv_c) * eps[1]
-        lat = Latents(z_s, z_c, mu_s, lv_s, mu_c, lv_c)
-        I, R, _ = origins.shape
-        near, far, hit = ray_cube_intersection(origins, dirs)
-        t, delta = sample_along_rays(near, far, n_samples, True, None, offsets)
-        pts = origins[:, :, None, :] + t[..., None] * dirs[:, :, None, :]
-        RS = R * n_samples
-        allp = pts.reshape(I, RS, 3) if prior_pts is None else torch.cat([pts.reshape(I, RS, 3), prior_pts], 1)
-        sigma, rgb = model.query(allp, lat, upd)
-        out = composite(sigma[:, :RS].view(I, R, n_samples), rgb[:, :RS].view(I, R, n_samples, 3), pts, t, delta, hit)
+        model, weights = self.model, self.weights
+        lat = model.encode(crops, sample=True, eps=eps)
+        out, prior_sigma = render_with_points(model, lat, origins, dirs, self.n_samples, None, upd, prior_pts,
+                                              offsets)
         fg = occ_t == 1
-        known = (occ_t >= 0).to(out.occupancy.dtype)
-        num = {"occ": (((out.occupancy - occ_t.to(out.occupancy.dtype).clamp(min=0.0)) ** 2) * known).sum(),
-               "rgb": (((out.rgb - rgb_t) ** 2).mean(-1) * fg.to(out.rgb.dtype)).sum()}
+        terms: dict[str, Tensor] = {"occ": L.occupancy_loss(out.occupancy, occ_t), "rgb": L.rgb_loss(out.rgb, rgb_t, fg)}
         if weights.lidar:
-            num["lidar"] = (((out.nocs - lidar_t) ** 2).sum(-1) * (lidar_v & fg).to(out.nocs.dtype)).sum()
+            terms["lidar"] = L.nocs_loss(out.nocs, lidar_t, lidar_v & fg)
         if weights.depth:
-            num["depth"] = (((out.nocs - depth_t) ** 2).sum(-1) * (depth_v & fg).to(out.nocs.dtype)).sum()
+            terms["depth"] = L.nocs_loss(out.nocs, depth_t, depth_v & fg)
         if weights.kl:
-            kl = 0.5 * (mu_s ** 2 + torch.exp(lv_s) - 1.0 - lv_s).sum(-1) + \
-                0.5 * (mu_c ** 2 + torch.exp(lv_c) - 1.0 - lv_c).sum(-1)
-            num["kl"] = kl.sum()
+            terms["kl"] = L.kl_loss(lat.mu_shape, lat.logvar_shape) + L.kl_loss(lat.mu_color, lat.logvar_color)
         if weights.prior:
-            num["prior"] = torch.exp(-sigma[:, RS:] * prior_d).sum()
-        share = torch.stack([num[k] / dens[j] for j, k in enumerate(names)])
-        w = torch.tensor([getattr(weights, k) for k in names], dtype=share.dtype, device=share.device)
-        return world * (w * share).sum(), share.detach()
+            terms["prior"] = L.dense_prior_loss(prior_sigma, self.prior_d)
+        counts = term_counts(self.names, occ_t, lidar_v, depth_v, prior_pts.shape[1] if prior_pts is not None else 0)
+        share = [terms[k] * f for k, f in zip(self.names, counts.to(dens) / dens)]
+        total = sum(getattr(weights, k) * v for k, v in zip(self.names, share))
+        return self.world * total, torch.stack([total, *share]).detach()
+
+
+def term_counts(names: Sequence[str], occ_t: Tensor, lidar_v: Tensor, depth_v: Tensor, prior_points: int) -> Tensor:
+    """[T] float32: what each loss of :mod:`stage1_shape.losses` averages over (at least 1), for the
+    instances of ``occ_t`` [n, R]: known pixels (occ), foreground pixels (rgb), foreground pixels with a
+    Lidar / completion point, instances (kl), prior points (prior)."""
+    f = torch.float32
+    fg = occ_t == 1
+    n = torch.tensor(float(occ_t.shape[0]))
+    c = {"occ": (occ_t >= 0).sum().to(f).clamp(min=1.0), "rgb": fg.sum().to(f).clamp(min=1.0), "kl": n,
+         "prior": n * prior_points,
+         "lidar": lambda: (lidar_v & fg).sum().to(f).clamp(min=1.0),
+         "depth": lambda: (depth_v & fg).sum().to(f).clamp(min=1.0)}
+    return torch.stack([(c[k]() if callable(c[k]) else c[k]).to(occ_t.device) for k in names])
 
 
 def term_names(weights: LossWeights) -> tuple[str, ...]:
@@ -491,9 +477,9 @@ def training_step_shard(step: torch.nn.Module, core: ShardStep, bank: InstanceBa
     """One step of rank ``rank`` of ``world`` on its contiguous share of the global batch.
 
     step: ``core`` (a :class:`ShardStep`) or the DDP module wrapping it. Returns (loss to backpropagate (world-scaled share),
-    terms [T] this rank's share of every unweighted term (all-reduce SUM over ranks = the global terms),
-    term names, rays of the global batch). Instances per rank differ by at most one; every rank needs one."""
-    from neurocs.distributed import shard_range
+    terms [1 + T] this rank's share of the weighted total and of every unweighted term (all-reduce SUM over
+    ranks = the global values), the T term names, rays of the global batch). Instances per rank differ by
+    at most one; every rank needs one."""
 
     weights, world, n_samples = core.weights, core.world, core.n_samples
     g = draw_global_batch(bank, core.model.num_bases, weights, instances_per_batch=instances_per_batch,
@@ -503,18 +489,8 @@ def training_step_shard(step: torch.nn.Module, core: ShardStep, bank: InstanceBa
     if I < world:
         raise ValueError(f"stage1: {I} instances per step cannot be shared by {world} processes "
                          "(raise stage1.instances_per_batch or use fewer processes)")
-    occ_all = bank.occ[g.pix]
-    fg_all = occ_all == 1
-    f = torch.float32
-    dens = {"occ": (occ_all >= 0).sum().to(f).clamp(min=1.0), "rgb": fg_all.sum().to(f).clamp(min=1.0),
-            "kl": torch.tensor(float(I)), "prior": torch.tensor(float(I * prior_points))}
-    if weights.lidar:
-        dens["lidar"] = (bank.lidar_valid[g.pix] & fg_all).sum().to(f).clamp(min=1.0)
-    if weights.depth:
-        dens["depth"] = (bank.depth_valid[g.pix] & fg_all).sum().to(f).clamp(min=1.0)
     names = core.names
-    dev = bank.dirs.device
-    den = torch.stack([dens[k].to(dev) for k in names])
+    den = term_counts(names, bank.occ[g.pix], bank.lidar_valid[g.pix], bank.depth_valid[g.pix], prior_points)
     a, b = shard_range(I, rank, world)
     inst, pix = g.inst[a:b], g.pix[a:b]
     n = b - a

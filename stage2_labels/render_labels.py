@@ -260,10 +260,29 @@ def _merge_rows(dst: h5py.File, srcs: Sequence[Path], n: int, B: int, S: int, st
     return copied
 
 
+def _write_rows(f, sl: slice, lab_views: list, maps, S: int) -> None:
+    """Write the rows ``sl`` of the label file (every dataset of the schema), then flag them done: the
+    maps are on disk before the flag, so a killed run never trusts a half-written row."""
+    f["window"][sl] = np.array([v.window for v in lab_views], np.int32)
+    f["box"][sl] = np.array([np.r_[v.dims, v.loc, v.ry] for v in lab_views], np.float64)
+    f["bbox"][sl] = np.array([v.bbox for v in lab_views], np.float64)
+    f["truncated"][sl] = np.array([v.truncated for v in lab_views], np.float32)
+    f["occluded"][sl] = np.array([v.occluded for v in lab_views], np.int8)
+    f["difficulty"][sl] = np.array([v.difficulty for v in lab_views], np.int8)
+    f["P2"][sl] = np.array([v.P2 for v in lab_views], np.float64)
+    f["nocs"][sl] = maps.nocs.astype(np.float16)
+    f["occupancy"][sl] = maps.occupancy.astype(np.float16)
+    f["mask"][sl] = np.stack([visible_mask_map(v, S) for v in lab_views]).astype(np.uint8)
+    f["rgb"][sl] = np.round(maps.rgb * 255.0).astype(np.uint8)
+    f.flush()
+    f["done"][sl] = True
+    f.flush()
+
+
 def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: str, map_size: int,
                      box_enlarge: float, encoder_enlarge: float, crop_size: int, n_samples: int,
                      batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
-                     device="cpu", progress: bool = True, on_batch: Callable[[int], None] | None = None,
+                     device="cpu", progress: bool = True, on_progress: Callable[[int], None] | None = None,
                      extra_attrs: dict | None = None, source: str = "nerf", shard: tuple[int, int] = (0, 1),
                      merge_from: Sequence[Path] = ()) -> WriteStats:
     """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
@@ -277,8 +296,8 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     are copied into this file before rendering what is still missing. Since the batches are fixed, a file
     merged from any number of parts holds exactly the arrays of an unsharded run.
 
-    on_batch(k) is called after the k-th batch of this call has been written and flagged done (tests use
-    it to simulate a kill)."""
+    on_progress(k) is called after the k-th batch of this call has been written and flagged done (the one
+    test hook of docs/DESIGN.md §5: tests raise from it to simulate a kill)."""
     import time
 
     t0 = time.time()
@@ -305,7 +324,7 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
         done = f["done"][...] if n else np.zeros(0, bool)
         starts = list(range(0, n, B))
         if shard[1] > 1:
-            from neurocs.distributed import shard_range
+            from neurocs.collective import shard_range
             lo, hi = shard_range(len(starts), int(shard[0]), int(shard[1]))
             starts = starts[lo:hi]
         todo = [b for b in starts if not done[b:b + B].all()]
@@ -325,26 +344,12 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
                 maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device)
             else:
                 maps = raw_label_maps(lab_views, S, source)
-            sl = slice(idx[0], idx[-1] + 1)
-            f["window"][sl] = np.array([v.window for v in lab_views], np.int32)
-            f["box"][sl] = np.array([np.r_[v.dims, v.loc, v.ry] for v in lab_views], np.float64)
-            f["bbox"][sl] = np.array([v.bbox for v in lab_views], np.float64)
-            f["truncated"][sl] = np.array([v.truncated for v in lab_views], np.float32)
-            f["occluded"][sl] = np.array([v.occluded for v in lab_views], np.int8)
-            f["difficulty"][sl] = np.array([v.difficulty for v in lab_views], np.int8)
-            f["P2"][sl] = np.array([v.P2 for v in lab_views], np.float64)
-            f["nocs"][sl] = maps.nocs.astype(np.float16)
-            f["occupancy"][sl] = maps.occupancy.astype(np.float16)
-            f["mask"][sl] = np.stack([visible_mask_map(v, S) for v in lab_views]).astype(np.uint8)
-            f["rgb"][sl] = np.round(maps.rgb * 255.0).astype(np.uint8)
-            f.flush()                                   # maps on disk before they are flagged done
-            f["done"][sl] = True
-            f.flush()
+            _write_rows(f, slice(idx[0], idx[-1] + 1), lab_views, maps, S)
             rendered += len(idx)
             batches += 1
             bar.update(len(idx))
-            if on_batch is not None:
-                on_batch(batches)
+            if on_progress is not None:
+                on_progress(batches)
         bar.close()
         if shard[1] <= 1:
             labels_h5.mark_complete(f)

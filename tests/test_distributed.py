@@ -212,8 +212,30 @@ def _jsonl(p: Path) -> list[dict]:
     return [json.loads(s) for s in p.read_text().splitlines() if s.strip()]
 
 
-def test_stage1_shard_step_world1_equals_training_step(world):
-    """The shard step of one rank of one (no DDP) reproduces training_step: same draws, same loss."""
+def _stage1_reference_step(model, bank, w, sec, generator):
+    """The step written out directly from its parts, drawing from the generator where they draw:
+    randperm, ray sampling, z noise inside ShapeModel.encode, prior points, offsets inside the renderer;
+    losses from stage1_shape.losses (the reference the one training path must reproduce)."""
+    from stage1_shape import losses as L
+    from stage1_shape import train as T
+    I = min(sec.instances_per_batch, bank.num_instances)
+    inst = torch.randperm(bank.num_instances, generator=generator)[:I]
+    pix = T.sample_rays(bank, inst, sec.rays_per_instance, generator)
+    lat = model.encode(bank.crops[inst], sample=True, generator=generator)
+    prior = L.random_cube_points(I, sec.prior_points, generator=generator)
+    origins = bank.origin[inst][:, None, :].expand(I, sec.rays_per_instance, 3)
+    out, sigma = T.render_with_points(model, lat, origins, bank.dirs[pix], sec.n_samples, generator, bank.hq[inst],
+                                      prior)
+    occ = bank.occ[pix]
+    terms = {"occ": L.occupancy_loss(out.occupancy, occ), "rgb": L.rgb_loss(out.rgb, bank.rgb[pix], occ == 1),
+             "kl": L.kl_loss(lat.mu_shape, lat.logvar_shape) + L.kl_loss(lat.mu_color, lat.logvar_color),
+             "prior": L.dense_prior_loss(sigma, sec.prior_d)}
+    return sum(getattr(w, k) * v for k, v in terms.items()), terms
+
+
+def test_stage1_one_process_step_equals_the_reference_and_two_shares_sum_to_it(world):
+    """The one training path for a world of one reproduces the step written out from its parts bit for
+    bit; the shares of a world of two (computed here in one process, no DDP) sum to the same terms."""
     from stage1_shape import driver as S1
     from stage1_shape import train as T
     from neurocs.dataset import KittiDataset
@@ -226,21 +248,26 @@ def test_stage1_shard_step_world1_equals_training_step(world):
     model = S1.build_model(sec, 0)
     kw = dict(instances_per_batch=sec.instances_per_batch, rays_per_instance=sec.rays_per_instance,
               prior_points=sec.prior_points)
+    ref_loss, ref_terms = _stage1_reference_step(model, bank, w, sec, torch.Generator().manual_seed(5))
     a = T.training_step(model, bank, w, n_samples=sec.n_samples, prior_d=sec.prior_d,
                         generator=torch.Generator().manual_seed(5), **kw)
-    core = T.ShardStep(model, w, sec.n_samples, sec.prior_d, 1)
-    loss, share, names, rays = T.training_step_shard(core, core, bank, generator=torch.Generator().manual_seed(5),
-                                                     rank=0, **kw)
-    assert rays == a.rays and names == tuple(a.terms)
-    for k, v in zip(names, share.tolist()):
-        assert v == pytest.approx(a.terms[k], rel=1e-6, abs=1e-9), k
-    assert float(loss.detach()) == pytest.approx(float(a.loss.detach()), rel=1e-6)
-    g1 = torch.autograd.grad(a.loss, list(model.parameters()), allow_unused=True)
-    g2 = torch.autograd.grad(loss, list(model.parameters()), allow_unused=True)
+    assert tuple(a.terms) == ("occ", "rgb", "kl", "prior")
+    for k, v in ref_terms.items():
+        assert a.terms[k] == float(v), (k, a.terms[k], float(v))
+    assert float(a.loss) == float(ref_loss)
+    g1 = torch.autograd.grad(ref_loss, list(model.parameters()), allow_unused=True)
+    g2 = torch.autograd.grad(a.loss, list(model.parameters()), allow_unused=True)
     for x, y in zip(g1, g2):
         assert (x is None) == (y is None)
         if x is not None:
-            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-8)
+            assert torch.equal(x, y)
+    core = T.ShardStep(model, w, sec.n_samples, sec.prior_d, 2)
+    shares = [T.training_step_shard(core, core, bank, generator=torch.Generator().manual_seed(5), rank=r, **kw)[1]
+              for r in range(2)]
+    total = (shares[0] + shares[1]).double()
+    assert float(total[0]) == pytest.approx(float(ref_loss), rel=1e-6)
+    for j, k in enumerate(core.names):
+        assert float(total[1 + j]) == pytest.approx(float(ref_terms[k]), rel=1e-6), k
 
 
 def test_stage1_two_ranks_match_one_process(world, tmp_path):

@@ -312,7 +312,7 @@ def test_resume_after_kill_equals_uninterrupted(world, tiny_run, tmp_path):
 
     work_b = tmp_path / "b"
     with pytest.raises(Killed):
-        run(_ctx(world, work_b), step_hook=kill_at_5)
+        run(_ctx(world, work_b), on_progress=kill_at_5)
     ck = torch.load(work_b / CHECKPOINT, weights_only=True)
     assert ck["step"] == 4 and not (work_b / "model.pt").exists()
     m = run(_ctx(world, work_b))

@@ -131,11 +131,11 @@ def stage1_dir(tmp_path_factory) -> Path:
     return d
 
 
-def _write(world, path, model, *, on_batch=None, B=2, S=12, split="train"):
+def _write(world, path, model, *, on_progress=None, B=2, S=12, split="train"):
     ds = KittiDataset(world, split, load_lidar=False, load_depth=False, synthetic=False)
     return write_label_file(path, ds, model, split=split, map_size=S, box_enlarge=1.1, encoder_enlarge=1.1,
                             crop_size=16, n_samples=8, batch_instances=B, stage1_key="s1key",
-                            config_yaml="stage2: test\n", progress=False, on_batch=on_batch)
+                            config_yaml="stage2: test\n", progress=False, on_progress=on_progress)
 
 
 # ---------------------------------------------------------------------------------------------- rays
@@ -233,12 +233,12 @@ def test_resume_after_interruption_is_identical(world, tmp_path):
 
     part = tmp_path / "labels_train.h5"
     with pytest.raises(Kill):
-        _write(world, part, model, on_batch=kill_after)
+        _write(world, part, model, on_progress=kill_after)
     assert not part.exists() and partial_path(part).exists()
     with h5py.File(partial_path(part), "r") as f:
         assert f["done"][...].tolist() == [True, True, True, True, False] and not f.attrs["complete"]
     calls = []
-    st = _write(world, part, model, on_batch=calls.append)
+    st = _write(world, part, model, on_progress=calls.append)
     assert st.resumed and st.rendered == 1 and calls == [1]
     with labels_h5.open_label_file(full) as a, labels_h5.open_label_file(part) as b:
         for k in ("frame_id", "row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2",
@@ -254,7 +254,7 @@ def test_bad_partial_files_are_refused_with_their_name(world, tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        _write(world, tmp_path / "labels_train.h5", model, on_batch=stop)
+        _write(world, tmp_path / "labels_train.h5", model, on_progress=stop)
     with h5py.File(part, "a") as f:
         f.attrs["schema_version"] = 99
     with pytest.raises(labels_h5.LabelFileError, match=r"labels_train\.h5\.partial: schema version 99"):
@@ -265,7 +265,7 @@ def test_bad_partial_files_are_refused_with_their_name(world, tmp_path):
         _write(world, tmp_path / "labels_train.h5", model)
     part.unlink()
     with pytest.raises(KeyboardInterrupt):
-        _write(world, tmp_path / "labels_train.h5", model, on_batch=stop)
+        _write(world, tmp_path / "labels_train.h5", model, on_progress=stop)
     with pytest.raises(labels_h5.LabelFileError, match=r"labels_train\.h5\.partial: partial label file of another job"):
         _write(world, tmp_path / "labels_train.h5", model, S=10)
 
@@ -416,7 +416,7 @@ def test_resume_after_sigkill(world, tmp_path):
         "from pathlib import Path\n"
         "import test_stage2 as T\n"
         "kill = lambda k: os.kill(os.getpid(), signal.SIGKILL) if k == 2 else None\n"
-        f"T._write(Path({str(world)!r}), Path({str(tmp_path / 'labels_train.h5')!r}), T._model(), on_batch=kill)\n")
+        f"T._write(Path({str(world)!r}), Path({str(tmp_path / 'labels_train.h5')!r}), T._model(), on_progress=kill)\n")
     p = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).parents[1], capture_output=True)
     assert p.returncode == -9, p.stderr.decode()[-2000:]
     part = partial_path(tmp_path / "labels_train.h5")
