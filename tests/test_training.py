@@ -1,0 +1,58 @@
+"""neurocs.training (the loop scaffold of stages 1 and 3) and neurocs.atomic."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from neurocs.atomic import atomic_path, atomic_write_text
+from neurocs.training import TrainingRun
+
+
+def test_log_feeds_writers_and_resume_cuts_the_log_to_the_checkpoint(tmp_path):
+    seen = []
+    tr = TrainingRun(tmp_path, step_key="epoch", writers=[lambda s, d: seen.append((s, d))])
+    assert tr.resume(lambda ck: 0) is None                      # nothing to resume
+    for e in (1, 2, 3):
+        tr.log(e, {"loss": 1.0 / e})
+        if e == 2:
+            tr.save({"epoch": 2, "w": torch.tensor([2.0])})
+    assert seen == [(1, {"loss": 1.0}), (2, {"loss": 0.5}), (3, {"loss": 1.0 / 3})]
+    assert [json.loads(s) for s in tr.metrics_path.read_text().splitlines()][0] == {"epoch": 1, "loss": 1.0}
+    # a run killed after logging epoch 3 but before its checkpoint resumes at 2; the log holds 1, 2 only
+    got = {}
+    tr2 = TrainingRun(tmp_path, step_key="epoch")
+    assert tr2.resume(lambda ck: got.update(ck) or ck["epoch"]) == 2
+    assert torch.equal(got["w"], torch.tensor([2.0]))
+    assert [r["epoch"] for r in tr2.records()] == [1, 2]
+    tr2.finish()
+    assert not tr2.checkpoint_path.exists()
+    # a fresh start (no checkpoint) drops an old log
+    assert TrainingRun(tmp_path).resume(lambda ck: 0) is None and not tr2.metrics_path.exists()
+
+
+def test_progress_hook_and_world_of_one_wrap(tmp_path):
+    calls = []
+    tr = TrainingRun(tmp_path, on_progress=calls.append)
+    tr.progress(1)
+    tr.progress(2)
+    assert calls == [1, 2]
+    m = torch.nn.Linear(2, 2)
+    assert tr.wrap(m, "cpu") is m
+
+
+def test_unreadable_checkpoint_names_the_file(tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="checkpoint.pt: unreadable checkpoint"):
+        TrainingRun(tmp_path).resume(lambda ck: 0)
+
+
+def test_atomic_write_leaves_old_file_or_new_and_no_temporary(tmp_path):
+    p = tmp_path / "a" / "f.txt"
+    atomic_write_text(p, "one")
+    with pytest.raises(ZeroDivisionError):
+        with atomic_path(p) as tmp:
+            tmp.write_text("half")
+            1 / 0
+    assert p.read_text() == "one" and sorted(x.name for x in p.parent.iterdir()) == ["f.txt"]
