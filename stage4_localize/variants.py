@@ -15,6 +15,9 @@ variant states how many detections took its own box and how many kept the detect
                          IoU exceeds the detector's expected IoU at its depth (measured on a calibration
                          split of the detector's own results), the detector's box elsewhere; every row
                          scored by its expected IoU x detector score.
+``base_rescored``        the detector's boxes scored by their expected IoU x detector score: the hybrid's
+                         rescoring alone, without any PnP box (what ``hybrid_iou`` gains over it is the
+                         PnP's contribution).
 ``base_pnp_yaw``         the detector's box with the PnP's yaw (where solved).
 ``swap_*``               oracle swaps (need GT labels): one component replaced by the truth at a time, to
                          measure what each is worth; never results to publish.
@@ -94,6 +97,13 @@ def hybrid_variant(base: Base, fused: Variant, pred_iou: np.ndarray, expected_io
     v = _take(base, take, fused.center, fused.dims, fused.yaw, score, why,
               f"pnp_fusion where the student's predicted IoU > the detector's expected IoU at its depth "
               f"(calibrated on {calibration}), else the detector's box")
+    return v
+
+
+def base_rescored_variant(base: Base, expected_iou: np.ndarray, calibration: str) -> Variant:
+    v = base_variant(base)
+    v.score = expected_iou * base.score
+    v.description = f"the detector's boxes scored by their expected IoU at their depth (calibrated on {calibration})"
     return v
 
 

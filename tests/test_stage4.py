@@ -444,7 +444,7 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
     m = D.run(ctx)
     ev = json.loads((work / "eval.json").read_text())["val"]
     assert set(ev) == {"base", "pnp", "pnp_fusion", "oracle_pnp", "oracle_pnp_fusion", "pnp_fusion_no_tta",
-                       "pnp_fusion_no_score", "hybrid_iou", "base_pnp_yaw", "swap_true_depth", "swap_true_yaw",
+                       "pnp_fusion_no_score", "hybrid_iou", "base_rescored", "base_pnp_yaw", "swap_true_depth", "swap_true_yaw",
                        "swap_true_score", "swap_base_true_depth"}
     s = m["val"]["solve"]
     c = ev["pnp"]["counts"]

@@ -85,6 +85,8 @@ def test_pnp_hybrid_and_counts():
     np.testing.assert_allclose(hyb.score, [0.7 * 0.9, 0.5 * 0.8, 0.5 * 0.7])
     np.testing.assert_allclose(hyb.center[2], base.center[2])
     assert V.counts(hyb, base.in_class)["detector_why"] == {"few_points": 1, "not_selected": 1}
+    resc = V.base_rescored_variant(base, np.array([0.5, 0.5, 0.5]), "train")
+    assert not resc.own.any() and np.allclose(resc.score, 0.5 * base.score) and np.allclose(resc.center, base.center)
 
 
 def test_swap_true_depth_keeps_the_projection():
