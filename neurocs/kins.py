@@ -116,13 +116,37 @@ def rle_decode(rle: dict, height: int, width: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ index
+_SEG_KEYS = ("i_segm", "a_segm", "inmodal_seg", "segmentation", "amodal_seg")
+
+
+def _compact_hook(d: dict) -> dict:
+    """json object_hook: shrink masks while the file is parsed, so that only one annotation's Python
+    floats are alive at a time (RLE counts lists -> int64 arrays, polygons -> float32 arrays). Anything
+    malformed is left as it is, for :func:`_compact` to report with the annotation's id."""
+    c = d.get("counts")
+    if isinstance(c, list) and "size" in d:
+        try:
+            d["counts"] = np.asarray(c, np.int64)
+        except (TypeError, ValueError):
+            pass
+        return d
+    for k in _SEG_KEYS:
+        v = d.get(k)
+        if isinstance(v, list):
+            try:
+                d[k] = [np.asarray(p, np.float32) for p in v]
+            except (TypeError, ValueError):
+                pass
+    return d
+
+
 def _compact(seg):
     """Keep a segmentation small: polygons -> float32 arrays, RLE counts lists -> compressed bytes."""
     if seg is None:
         return None
     if isinstance(seg, dict):
         counts = seg.get("counts")
-        if isinstance(counts, list):
+        if isinstance(counts, (list, np.ndarray)):
             h, w = (int(s) for s in seg["size"])
             return _to_rle(seg, h, w)
         if isinstance(counts, str):
@@ -189,7 +213,7 @@ def parse_kins(path) -> KinsIndex:
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            data = json.load(f)
+            data = json.load(f, object_hook=_compact_hook)
     except FileNotFoundError:
         raise KinsFormatError(f"{path}: KINS json not found (dataset.kins_json, relative to training/)") from None
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:

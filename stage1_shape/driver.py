@@ -289,6 +289,9 @@ def _train_bank(ctx: StageContext) -> tuple[T.InstanceBank, dict]:
     bank = T.pack_bank(recs, torch.device(ctx.device), use_lidar=uses_lidar, use_depth=uses_depth,
                        fg_weight=sec.fg_sample_weight, boundary_weight=sec.boundary_sample_weight,
                        point_weight=sec.point_sample_weight)
+    # train-split instance rows with / without a mask, and why (KINS: neurocs.dataset.KittiDataset.mask_counts)
+    counts["masks"] = ds.mask_counts() or {"format": "png", "rows": counts["seen"],
+                                           "with_mask": counts["seen"] - counts["empty_mask"]}
     return bank, counts
 
 
@@ -360,7 +363,7 @@ def _write_outputs(ctx: StageContext, model: ShapeModel, bank: T.InstanceBank, c
                      "hq_instances": int(bank.hq.sum()), "skipped_empty_mask": counts["empty_mask"],
                      "skipped_no_ray": counts["no_ray"], "steps": sec.steps, "variant": sec.variant,
                      "active_losses": section_loss_weights(sec).active(), "resumed_from_step": resumed_from,
-                     "previews": len(previews), "mesh_triangles": meshes}
+                     "previews": len(previews), "mesh_triangles": meshes, "masks": counts.get("masks")}
     if tr.shard.distributed:
         metrics["processes"] = tr.shard.count
     last = tr.records()
