@@ -314,6 +314,7 @@ def build_variants(ctx: StageContext, setup: dict, sd: SplitDetections, sols: di
         if iou is not None and setup["calibration"] is not None:
             exp_iou = A.expected_detector_iou(setup["calibration"], sd.depth)
             out["hybrid_iou"] = V.hybrid_variant(base, fused, iou, exp_iou, setup["calibration"]["split"])
+            out["base_rescored"] = V.base_rescored_variant(base, exp_iou, setup["calibration"]["split"])
     if "student_no_tta" in sols:
         sol, iou = sols["student_no_tta"]
         p = V.pnp_variant(base, sol, iou * sd.score if iou is not None else sd.score, "")
