@@ -1,4 +1,4 @@
-"""Progress that reads well on a terminal and in a log file: one helper, :func:`progress`.
+"""Progress that reads well on a terminal and in a log file: one helper, :func:`progress_bar`.
 
 On a terminal it is tqdm's bar. When the stream it writes to (stderr by default) is not a terminal -- a
 log file, a pipe, a batch scheduler -- tqdm's carriage-return frames would pile up as garbage (each
@@ -19,7 +19,7 @@ import sys
 import time
 from typing import IO, Iterable
 
-__all__ = ["progress", "LineProgress", "use_lines"]
+__all__ = ["progress_bar", "progress", "LineProgress", "use_lines"]
 
 DEFAULT_EVERY_S = 30.0
 
@@ -154,7 +154,7 @@ class LineProgress:
         self.lines_written += 1
 
 
-def progress(iterable: Iterable | None = None, desc: str = "", total: float | None = None, *,
+def progress_bar(iterable: Iterable | None = None, desc: str = "", total: float | None = None, *,
              disable: bool | None = False, unit: str = "it", initial: float = 0, leave: bool | None = True,
              every_s: float | None = None, file: IO | None = None, **tqdm_kwargs):
     """A progress bar: tqdm on a terminal, :class:`LineProgress` elsewhere (see the module docstring).
@@ -171,3 +171,6 @@ def progress(iterable: Iterable | None = None, desc: str = "", total: float | No
     from tqdm import tqdm
     return tqdm(iterable, desc=desc, total=total, unit=unit, initial=initial, leave=leave, file=file,
                 **tqdm_kwargs)
+
+
+progress = progress_bar   # the same helper under a shorter name (for modules without a ``progress`` argument)

@@ -8,10 +8,11 @@ folder (``runs/<run>/<stage>/<key>/events.out.tfevents.*``; while a stage trains
 Writing needs the ``tensorboard`` package (``pip install -e .[tensorboard]``; it is in the ``test`` extra
 that ``make`` installs: about 80 MB and 25 s of install, against a 2 GB environment). Without it, or
 with ``NEUROCS_TENSORBOARD=0``, :func:`open_board` returns a board that writes nothing, and says so
-once. A resumed stage passes ``purge_step``: TensorBoard then drops the killed run's events at or after
-it, so curves show each step once.
+once. The writer is opened at the first logged step with ``purge_step`` = that step: after a kill and
+resume TensorBoard drops the killed run's events at or after it, so the curves show each step once.
 
-The board is passed explicitly to whoever logs (no global writer).
+A board is a :data:`neurocs.training.MetricsWriter` (``board(step, scalars)``): pass it in a training
+run's ``writers``; it is passed explicitly to whoever logs (no global writer).
 """
 from __future__ import annotations
 
@@ -54,29 +55,43 @@ def flat_scalars(d: Mapping, prefix: str = "", sep: str = "/") -> dict[str, floa
 
 
 class Board:
-    """Scalars and images of one training run; a no-op when ``writer`` is None."""
+    """Scalars and images of one training run into ``folder``; writes nothing when ``folder`` is None.
 
-    def __init__(self, writer=None, folder: Path | None = None):
-        self.writer = writer
+    ``make_writer(folder, purge_step)`` creates the SummaryWriter lazily, at the first write."""
+
+    def __init__(self, folder: Path | None = None, make_writer=None):
         self.folder = folder
+        self._make = make_writer
+        self.writer = None
+        self.closed = False
 
     @property
     def enabled(self) -> bool:
-        return self.writer is not None
+        return self.folder is not None and self._make is not None and not self.closed
+
+    def _get(self, step: int):
+        if self.writer is None and self.enabled:
+            self.writer = self._make(self.folder, int(step))
+        return self.writer
+
+    def __call__(self, step: int, scalars: Mapping) -> None:
+        """The :data:`neurocs.training.MetricsWriter` interface."""
+        self.scalars(step, scalars)
 
     def scalars(self, step: int, values: Mapping, prefix: str = "", skip=("step", "epoch")) -> int:
         """Every finite number of ``values`` (nested dicts flattened to ``a/b``) at ``step``, tagged
         ``prefix + key``; keys in ``skip`` are left out. Returns how many were written."""
-        if self.writer is None:
-            return 0
         vals = flat_scalars({k: v for k, v in values.items() if k not in skip}, prefix)
+        w = self._get(step) if vals else None
+        if w is None:
+            return 0
         for tag, v in vals.items():
-            self.writer.add_scalar(tag, v, int(step))
+            w.add_scalar(tag, v, int(step))
         return len(vals)
 
     def image(self, tag: str, image: np.ndarray, step: int = 0) -> None:
         """One RGB uint8 image ``[H, W, 3]`` (or grey ``[H, W]``)."""
-        if self.writer is None:
+        if not self.enabled:
             return
         a = np.asarray(image)
         if a.dtype != np.uint8:
@@ -85,11 +100,11 @@ class Board:
             a = np.repeat(a[..., None], 3, -1)
         if a.ndim != 3 or a.shape[2] not in (3, 4):
             raise ValueError(f"tb image {tag!r}: expected [H, W, 3], got {a.shape}")
-        self.writer.add_image(tag, a[..., :3], int(step), dataformats="HWC")
+        self._get(step).add_image(tag, a[..., :3], int(step), dataformats="HWC")
 
     def image_files(self, prefix: str, paths, step: int = 0, limit: int = 4) -> int:
         """PNG files (at most ``limit``) as images tagged ``prefix/<file stem>``. Returns how many."""
-        if self.writer is None:
+        if not self.enabled:
             return 0
         from neurocs.kitti import read_image
         n = 0
@@ -106,6 +121,7 @@ class Board:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+        self.closed = True
 
     def __enter__(self):
         return self
@@ -115,10 +131,10 @@ class Board:
         return False
 
 
-def open_board(folder: str | Path, enabled: bool = True, purge_step: int | None = None) -> Board:
+def open_board(folder: str | Path, enabled: bool = True) -> Board:
     """A :class:`Board` writing event files into ``folder`` (the stage's work folder, beside
     ``metrics.jsonl``). ``enabled=False`` (e.g. a rank other than 0), ``NEUROCS_TENSORBOARD=0`` or no
-    tensorboard package: a board that writes nothing. ``purge_step``: the step a resumed run restarts at."""
+    tensorboard package: a board that writes nothing."""
     global _said_missing
     if not enabled or os.environ.get("NEUROCS_TENSORBOARD", "1").strip().lower() in ("0", "false", "no", "off"):
         return Board()
@@ -131,6 +147,7 @@ def open_board(folder: str | Path, enabled: bool = True, purge_step: int | None 
             print("[tensorboard] not installed: no event files (pip install -e .[tensorboard])", file=sys.stderr)
             _said_missing = True
         return Board()
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    return Board(SummaryWriter(log_dir=str(folder), purge_step=purge_step, flush_secs=30), folder)
+    def make(where: Path, first_step: int):
+        where.mkdir(parents=True, exist_ok=True)
+        return SummaryWriter(log_dir=str(where), purge_step=first_step, flush_secs=30)
+    return Board(Path(folder), make)

@@ -327,8 +327,8 @@ def line_plot(series, title: str = "", xlabel: str = "", ylabel: str = "", size=
     ally = np.concatenate([v[1] for v in clean.values()])
     x0, x1 = float(allx.min()), float(allx.max())
     y0, y1 = float(ally.min()), float(ally.max())
-    if x1 <= x0:
-        x0, x1 = x0 - 0.5, x1 + 0.5
+    if x1 <= x0:                       # one x value: show it against 0 (e.g. one validation epoch)
+        x0, x1 = (0.0, x1) if x1 > 0 else (x0 - 0.5, x1 + 0.5)
     if y1 <= y0:
         y0, y1 = y0 - (abs(y0) * 0.1 + 0.5), y1 + (abs(y1) * 0.1 + 0.5)
     span = y1 - y0
@@ -348,7 +348,7 @@ def line_plot(series, title: str = "", xlabel: str = "", ylabel: str = "", size=
         v = int(round(px(x0, t)[1]))
         cv2.line(img, (ml, v), (ml + pw, v), (230, 230, 230), 1)
         cv2.line(img, (ml - 4, v), (ml, v), (0, 0, 0), 1)
-        lab = f"{10 ** t:.3g}" if log_y else f"{t:.3g}"
+        lab = f"{10 ** t:.3g}" if log_y else f"{t:.4g}"
         cv2.putText(img, lab, (max(1, ml - 6 - _text_width(lab, 0.33)), v + 4), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
     for k, (name, (xs, ys)) in enumerate(clean.items()):
         col = SERIES_COLORS[k % len(SERIES_COLORS)]
