@@ -2,7 +2,7 @@
 
 Owned by the core so that stage 2 writes and stage 3 reads it without importing each other.
 
-File ``labels_<split>.h5`` — fixed-size arrays indexed by instance ``i`` (N instances), maps of
+File ``labels_<imageset>.h5`` (:func:`label_file_name`; the split's ImageSets name, :mod:`neurocs.splits`) — fixed-size arrays indexed by instance ``i`` (N instances), maps of
 ``S x S`` pixels covering the crop ``window`` of the image (stretched; see
 ``neurocs.dataset.crop_resize`` / ``resample_map``):
 
@@ -38,6 +38,11 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 MAP_DATASETS = ("nocs", "occupancy", "mask", "rgb")
+
+
+def label_file_name(imageset: str) -> str:
+    """The label file of an ImageSets split: ``labels_<imageset>.h5`` (written by stage 2, read by stage 3)."""
+    return f"labels_{imageset}.h5"
 
 
 class LabelFileError(RuntimeError):
@@ -103,6 +108,9 @@ def open_label_file(path: str | Path, require_complete: bool = True) -> h5py.Fil
     try:
         f = h5py.File(path, "r")
     except OSError as e:
+        if "unable to lock file" in str(e):
+            raise LabelFileError(f"{path}: in use: another process holds it open for writing (a stage 2 still "
+                                 f"running?); wait for it to finish") from None
         raise LabelFileError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {e}") from None
     try:
         ver = f.attrs.get("schema_version")
@@ -126,6 +134,14 @@ def open_label_file(path: str | Path, require_complete: bool = True) -> h5py.Fil
 
 
 def read_instance(f: h5py.File, i: int) -> LabelInstance:
+    try:
+        return _read_instance(f, i)
+    except OSError as e:  # a damaged chunk: the gzip filter fails
+        raise LabelFileError(f"{f.filename}: instance {i} cannot be read ({e}); the file is damaged: "
+                             f"re-run stage 2 (neurocs-pipeline run --stages 2 --force)") from None
+
+
+def _read_instance(f: h5py.File, i: int) -> LabelInstance:
     b = f["box"][i]
     return LabelInstance(
         frame_id=f["frame_id"][i].decode(), row=int(f["row"][i]), window=f["window"][i], box=b, bbox=f["bbox"][i],

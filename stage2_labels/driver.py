@@ -1,12 +1,13 @@
 """Stage 2 driver: NOCS pseudo ground truth rendered from the stage-1 shape model into HDF5.
 
 For each split of ``stage2.splits`` ("train" -> ``dataset.train_split``, "val" -> ``dataset.val_split``,
-anything else is an ImageSets name) writes ``labels_<split>.h5`` (schema: :mod:`neurocs.labels_h5`;
+anything else is an ImageSets name; :mod:`neurocs.splits`) writes ``labels_<imageset>.h5``, named, like its
+metrics and quality entries, after the ImageSets name (schema: :mod:`neurocs.labels_h5`;
 rendering and resuming: :mod:`stage2_labels.render_labels`). On the synthetic world it then measures the
 labels against the exact NOCS (:mod:`stage2_labels.quality`): ``quality.json``, a printed table and
 ``quality_<split>.png``.
 
-Sharding (:mod:`neurocs.distributed`): with ``ctx.shard`` = i/n each process renders the contiguous block i
+Sharding (:mod:`neurocs.collective`): with ``ctx.shard`` = i/n each process renders the contiguous block i
 of the split's fixed instance batches into ``labels_<split>.h5.shard-i-of-n``; under torchrun rank 0 then
 merges the parts (after a barrier) into ``labels_<split>.h5``; independent ``--shard`` processes leave
 their parts, and the next run without a shard merges them (rendering whatever no part holds). The batches
@@ -23,20 +24,18 @@ from pathlib import Path
 import torch
 import yaml
 
-from neurocs import distributed as D
+from neurocs import collective as D
 from neurocs import labels_h5
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.pipeline import StageContext, StageSpec
+from neurocs.splits import imageset_of
 from stage2_labels import quality as Q
 from stage2_labels.render_labels import shard_file, shard_files, write_label_file
 
-__all__ = ["STAGE", "run", "imageset_of", "stage1_key_of"]
+__all__ = ["STAGE", "run", "stage1_key_of"]
 
 
-def imageset_of(split: str, cfg) -> str:
-    """Config split name -> ImageSets file name."""
-    return {"train": cfg.dataset.train_split, "val": cfg.dataset.val_split}.get(split, split)
 
 
 def stage1_key_of(folder: Path) -> str:
@@ -68,11 +67,11 @@ def run(ctx: StageContext) -> dict:
     metrics: dict = {"splits": {}}
     results = []
     ctx.work_dir.mkdir(parents=True, exist_ok=True)
-    for split in sec.splits:
-        imageset = imageset_of(split, ctx.cfg)
+    for split in dict.fromkeys(imageset_of(s, ctx.cfg.dataset) for s in sec.splits):     # ImageSets names
+        imageset = split
         ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=sec.label_source == "lidar",
                           load_depth=sec.label_source == "completion", synthetic=False)
-        out = ctx.work_dir / f"labels_{split}.h5"
+        out = ctx.work_dir / labels_h5.label_file_name(imageset)
         write = functools.partial(
             write_label_file, dataset=ds, model=model, split=split, map_size=sec.map_size,
             box_enlarge=sec.box_enlarge, encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,

@@ -10,7 +10,7 @@ Artifact (ctx.work_dir, renamed to the artifact folder on return):
 
 Validation (every ``val_every`` epochs), on the val split's GT boxes (no jitter), flip TTA if ``val_tta``:
 * against the *exact* NOCS of the synthetic world (``ctx.data.synthetic``), prefix ``exact_``;
-* against ``labels_<val_split>.h5`` of the stage-2 artifact when it exists, prefix ``labels_``:
+* against ``labels_<dataset.val_split>.h5`` of the stage-2 artifact when it exists, prefix ``labels_``:
   NOCS error x size in cm over GT-mask pixels (median, p90), mask IoU (mean over instances, fg_prob > 0.5),
   and the Spearman correlation of the predicted score with the true 3D IoU of the PnP box (size
   perturbed by ``size_noise`` with a fixed seed).
@@ -29,12 +29,15 @@ from neurocs import collective as C
 from neurocs import geometry as geo
 from neurocs.atomic import atomic_torch_save
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
+from neurocs.labels_h5 import label_file_name
 from neurocs.pipeline import StageContext, StageSpec
+from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
 from .data import BatchLoader, CropParams, ImageCache, LabelSet
 from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
 from .model import Student, load_pretrained_backbone
+from .panels import write_student_panels
 
 __all__ = ["STAGE", "run", "train_student", "train_step", "evaluate_student", "exact_label_set", "TrainResult",
            "ShardLoss", "compute_losses", "loss_denominators"]
@@ -120,7 +123,7 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
     """A LabelSet of the split's instances with the *exact* NOCS / visible mask of the synthetic world,
     sampled (nearest) at the crop pixel centres of ``crop_window(bbox, enlarge)`` at ``size`` — the windows
     evaluation crops use, so no resampling error enters the reference."""
-    from tqdm import tqdm
+    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     fids, rows, wins, boxes, bboxes, P2s, nocs, masks = [], [], [], [], [], [], [], []
     imgs: dict[str, np.ndarray] = {}
     for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
@@ -212,7 +215,7 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     DistributedDataParallel when there are several ranks). BatchNorm is synchronized (SyncBatchNorm) on
     CUDA; on CPU torch has no SyncBatchNorm, so each rank normalizes over its own rows. Rank 0 alone
     validates and writes checkpoint and metrics; all ranks resume from them."""
-    from tqdm import tqdm
+    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     shard = shard if shard.group else C.Shard()
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seed)
@@ -309,12 +312,17 @@ def run(ctx: StageContext) -> dict:
     sec = ctx.section
     cfg = ctx.cfg
     lab_dir = Path(ctx.inputs["stage2_labels"])
-    train_path = lab_dir / f"labels_{cfg.dataset.train_split}.h5"
+    train_path = lab_dir / label_file_name(cfg.dataset.train_split)
+    if not train_path.is_file():
+        have = sorted(p.name for p in lab_dir.glob("labels_*.h5"))
+        raise FileNotFoundError(f"{train_path}: stage 3 trains on dataset.train_split = {cfg.dataset.train_split!r}, "
+                                f"but the stage-2 artifact holds {have or 'no label files'} (stage2.splits "
+                                f"{list(cfg.stage2.splits)}: list 'train' there)")
     labels = LabelSet.load(train_path)
     ds_train = KittiDataset(ctx.data.root, cfg.dataset.train_split, cfg.dataset, load_lidar=False, load_depth=False)
     images = ImageCache(ds_train.train_dir / cfg.dataset.image_dir, labels.frame_id, progress=ctx.progress)
     val_sets = {}
-    val_path = lab_dir / f"labels_{cfg.dataset.val_split}.h5"
+    val_path = lab_dir / label_file_name(cfg.dataset.val_split)
     if val_path.exists():
         vl = LabelSet.load(val_path)
         val_sets["labels"] = (vl, ImageCache(ds_train.train_dir / cfg.dataset.image_dir, vl.frame_id))
@@ -323,8 +331,9 @@ def run(ctx: StageContext) -> dict:
                               synthetic=True)
         val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress)
     shard = ctx.shard
+    board = open_board(ctx.work_dir, enabled=shard.is_main)     # TensorBoard beside metrics.jsonl
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,
-                        progress=ctx.progress, val_sets=val_sets, shard=shard)
+                        progress=ctx.progress, val_sets=val_sets, shard=shard, writers=(board,))
     if not shard.is_main:
         return {"rank": shard.index, "train_seconds": round(res.seconds, 2)}
     meta = {"crop_size": sec.crop_size, "enlarge": sec.enlarge, "mask_context": sec.mask_context,
@@ -333,6 +342,9 @@ def run(ctx: StageContext) -> dict:
     res.model.meta = meta
     atomic_torch_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
     (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
+    panels = write_student_panels(res.model, val_sets, sec, ctx.device, Path(ctx.work_dir))   # student vs labels
+    board.image_files("student", panels, sec.epochs)
+    board.close()
     last = res.history[-1] if res.history else {}
     out = {"train_instances": len(labels), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
            "resumed_from_epoch": res.resumed_from}

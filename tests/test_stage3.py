@@ -396,3 +396,37 @@ def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
         assert torch.equal(getattr(a, k), getattr(b, k)), k
     s = st2.predict_iou(b, torch.zeros(3, 4, 32, 32))
     assert s.shape == (3,)
+
+
+def test_train_split_trainval_stage3_reads_the_labels_stage2_wrote(tmp_path):
+    """With dataset.train_split: trainval, stage 2's "train" entry writes labels_trainval.h5 (split names are
+    ImageSets names, neurocs.splits) and stage 3 trains on exactly that file; a missing file is an error
+    that names it and says what stage 2 holds."""
+    import dataclasses
+
+    from neurocs.synth import generate_world
+    from stage2_labels import driver as S2
+    from stage3_student.driver import STAGE
+    root = tmp_path / "world"
+    generate_world(dataclasses.replace(load_config(None).synth, frames=4), root, progress=False)
+    sets = root / "ImageSets"
+    frames = (sets / "train.txt").read_text().split() + (sets / "val.txt").read_text().split()
+    (sets / "trainval.txt").write_text("".join(f + "\n" for f in frames))
+    cfg = _cfg(tmp_path, "dataset.train_split=trainval", "stage2.label_source=lidar", "stage2.map_size=16",
+               "stage2.panels=0", "stage3.epochs=1", "stage3.score_head=false")
+    data = DataSource(root, root / "detections", "w", False)
+    lab = tmp_path / "s2"
+    lab.mkdir()
+    m2 = S2.run(StageContext(cfg=cfg, section=cfg.stage2, data=data, inputs={}, work_dir=lab, key="k2",
+                             device="cpu", progress=False))
+    assert sorted(p.name for p in lab.glob("labels_*.h5")) == ["labels_trainval.h5"]
+    assert list(m2["splits"]) == ["trainval"]
+    ctx = StageContext(cfg=cfg, section=cfg.stage3, data=data, inputs={"stage2_labels": lab}, work_dir=tmp_path / "s3",
+                       key="k3", device="cpu", progress=False)
+    out = STAGE.run(ctx)
+    n = len(LabelSet.load(lab / "labels_trainval.h5"))
+    assert out["train_instances"] == n and load_student(tmp_path / "s3" / "model.pt", "cpu").meta["labels_file"] == \
+        "labels_trainval.h5"
+    (lab / "labels_trainval.h5").rename(lab / "labels_train.h5")
+    with pytest.raises(FileNotFoundError, match=r"labels_trainval.h5: stage 3 trains on .*labels_train.h5"):
+        STAGE.run(dataclasses.replace(ctx, work_dir=tmp_path / "s3b"))
