@@ -157,3 +157,51 @@ def test_ap40_quantisation_note():
     assert r41.ap40["iou_0.7"]["3d"]["easy"] == pytest.approx(100.0)
     assert "note: only easy 40, moderate 40, hard 40 valid GT: AP40 there is quantised" in format_table(r40)
     assert quantisation_note(r41) == "" and "note:" not in format_table(r41)
+
+
+# ------------------------------------------------------------------------------------------ issue 15: label HDF5
+
+def _label_h5(path, n=4, S=16):
+    from neurocs.labels_h5 import create_label_file, mark_complete
+    f = create_label_file(path, n, S, "train", "k", "")
+    f["frame_id"][:] = [b"%06d" % i for i in range(n)]
+    f["nocs"][:] = np.random.default_rng(0).random((n, S, S, 3)).astype(np.float16)
+    f["done"][:] = True
+    mark_complete(f)
+    f.close()
+
+
+def test_hdf5_held_open_by_a_writer_says_in_use(tmp_path):
+    import subprocess
+    import sys
+    p = tmp_path / "labels_train.h5"
+    _label_h5(p)
+    writer = subprocess.Popen([sys.executable, "-c", f"import h5py, time; f = h5py.File({str(p)!r}, 'a'); "
+                               "print('open', flush=True); time.sleep(30)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "open"
+        with pytest.raises(LabelFileError, match=r"labels_train.h5: in use: another process holds it open for writing"):
+            open_label_file(p)
+    finally:
+        writer.kill()
+        writer.wait()
+    open_label_file(p).close()                                   # readable once the writer is gone
+
+
+def test_hdf5_zeroed_block_names_file_and_instance(tmp_path):
+    import h5py
+    from neurocs.labels_h5 import read_instance
+    p = tmp_path / "labels_train.h5"
+    _label_h5(p)
+    with h5py.File(p, "r") as f:
+        info = f["nocs"].id.get_chunk_info(2)
+    raw = bytearray(p.read_bytes())
+    raw[info.byte_offset:info.byte_offset + info.size] = bytes(info.size)
+    p.write_bytes(bytes(raw))
+    f = open_label_file(p)
+    try:
+        assert read_instance(f, 1).frame_id == "000001"          # the others still read
+        with pytest.raises(LabelFileError, match=r"labels_train.h5: instance 2 cannot be read .*damaged"):
+            read_instance(f, 2)
+    finally:
+        f.close()
