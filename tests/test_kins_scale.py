@@ -215,3 +215,53 @@ def test_stage1_metrics_hold_the_mask_counts(tmp_path):
     assert got["rows"] == want["rows"] > got["with_mask"] == want["with_mask"] > 0
     assert got["no_frame"] == want["no_frame"] > 0 and got["low_iou"] == want["low_iou"] > 0
     assert metrics["instances"] <= got["with_mask"]
+
+
+def test_real_fixture_cars_get_masks_with_ids_not_frame_numbers(kitti_fixture, tmp_path):
+    """The three real KITTI frames with a KINS-2020-format json whose image ids are not the frame numbers
+    (5000 + frame) and whose masks are polygons of the projected 3D boxes: every real car gets its mask,
+    inside its 2D box, and a pedestrian annotation with a car's exact box does not take the car row."""
+    import cv2
+
+    from neurocs import geometry as geo
+    root = tmp_path / "k"
+    (root / "ImageSets").mkdir(parents=True)
+    (root / "training").mkdir()
+    for d in ("image_2", "label_2", "calib"):
+        (root / "training" / d).symlink_to(kitti_fixture / "training" / d)
+    fids = sorted(p.stem for p in (kitti_fixture / "training" / "label_2").glob("*.txt"))
+    kitti.write_split(root / "ImageSets" / "train.txt", fids)
+    images, anns, cars = [], [], 0
+    for fid in fids:
+        L = kitti.read_label(root / "training" / "label_2" / f"{fid}.txt")
+        C = kitti.read_calib(root / "training" / "calib" / f"{fid}.txt")
+        iid = 5000 + int(fid)
+        images.append({"id": iid, "file_name": f"{fid}.png", "height": IMAGE_H, "width": IMAGE_W})
+        for r in np.flatnonzero(L.type != "DontCare"):
+            uv, _ = geo.project_rect_to_image(geo.boxes_to_corners_cam(L.loc[r], L.dims[r], L.ry[r]).reshape(-1, 3), C.P2)
+            uv = np.clip(uv, 0, [IMAGE_W, IMAGE_H])
+            hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
+            poly = [round(float(v), 2) for v in hull.ravel()]
+            x1, y1 = hull.min(0)
+            x2, y2 = hull.max(0)
+            box = [float(x1), float(y1), float(x2 - x1), float(y2 - y1)]
+            cat = kins.KITTI_TO_KINS_ID[L.type[r]]
+            anns.append({"id": len(anns) + 1, "image_id": iid, "category_id": cat, "a_segm": [poly], "i_segm": [poly],
+                         "a_bbox": box, "i_bbox": box, "oco_id": 0, "ico_id": 0})
+            if L.type[r] == "Car":
+                cars += 1
+                anns.append({**anns[-1], "id": len(anns) + 1, "category_id": 2})   # a pedestrian on the car's box
+    (root / "training" / "kins").mkdir()
+    (root / "training" / "kins" / "instances.json").write_text(json.dumps(
+        {"images": images, "annotations": anns, "categories": [{"id": k, "name": v} for k, v in kins.KINS_CATEGORIES.items()]}))
+    kins.clear_cache()
+    ds = KittiDataset(root, "train", _cfg(), load_lidar=False)
+    c = ds.check_masks()
+    assert c["rows"] == cars == 2 and c["with_mask"] == 2
+    for fid, row in ds.instance_refs():
+        f = ds.frame(fid)
+        m = f.instance_ids == row + 1
+        x1, y1, x2, y2 = f.labels.bbox[row]
+        ys, xs = np.nonzero(m)
+        assert m.sum() > 0.5 * (x2 - x1) * (y2 - y1)
+        assert xs.min() >= x1 - 3 and xs.max() <= x2 + 3 and ys.min() >= y1 - 3 and ys.max() <= y2 + 3
