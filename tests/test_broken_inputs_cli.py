@@ -161,3 +161,12 @@ def test_eval_outputs_checked_before_the_table(tmp_path):
     r = _cli(base + ["--json", str(tmp_path / "new" / "dir" / "ap.json"), "--pr", str(tmp_path / "new" / "pr.png")])
     assert r.exit_code == 0 and (tmp_path / "new" / "dir" / "ap.json").is_file() and (tmp_path / "new" / "pr.png").is_file()
     assert "note: only moderate 1, hard 1 valid GT" in r.output and "no valid GT for easy" in r.output
+
+
+def test_inspect_out_that_cannot_be_created(tmp_path):
+    from test_broken_inputs import _label_h5
+    p = tmp_path / "labels_train.h5"
+    _label_h5(p)
+    r = _cli(["inspect", str(p), "--instance", "0", "--out", "/proc/neurocs_no/out"])
+    assert r.exit_code == 1 and "\nError: /proc/neurocs_no: No such file or directory" in r.output
+    assert "Traceback" not in r.output
