@@ -6,7 +6,7 @@
 Generates (in a temporary folder, removed afterwards unless --keep) a KITTI-layout root with a KINS-format
 json of KITTI's counts (7,481 images, 8 annotations each = 59,848 polygon annotations, 6 frames left out,
 image ids != frame numbers; ``tests/test_kins_scale.make_kins_root``), then measures, each in a fresh
-process so that peak memory (ru_maxrss) belongs to that phase alone:
+process so that peak memory (VmHWM) belongs to that phase alone:
 
 1. ``index``   parsing the json into the per-frame index once (seconds, peak and retained RSS);
 2. ``frames``  the split-wide mask counts, then ``KittiDataset.frame`` + ``frame_instances`` (lidar and
@@ -51,6 +51,12 @@ def _rss_mb() -> float:
 
 
 def _peak_mb() -> float:
+    """This process's peak RSS (VmHWM: reset by exec, unlike ru_maxrss, which a child started by
+    subprocess inherits from its parent on Linux)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
