@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry as geo
+from neurocs import seeds
 from neurocs import kitti
 from neurocs.dataset import resample_map
 from neurocs.labels_h5 import open_label_file, read_index
@@ -87,7 +88,7 @@ class ImageCache:
     """Decoded RGB images of the frames a label set refers to, read once from ``<image_dir>/<fid>.png``."""
 
     def __init__(self, image_dir: str | Path, frame_ids, progress: bool = False):
-        from tqdm import tqdm
+        from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
         self.image_dir = Path(image_dir)
         self.images: dict[str, np.ndarray] = {}
         for fid in tqdm(sorted(set(frame_ids)), desc="decode images", disable=not progress, leave=False):
@@ -255,7 +256,7 @@ class _EpochDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, k):
         i = int(self.order[k])
-        rng = None if self.seed_key is None else np.random.default_rng(list(self.seed_key) + [i])
+        rng = None if self.seed_key is None else seeds.rng(*self.seed_key, i)
         return make_sample(self.images[self.labels.frame_id[i]], self.labels, i, self.params, rng)
 
 
@@ -271,12 +272,12 @@ class BatchLoader:
                  num_workers: int = 0, prefetch: int = 2, indices: np.ndarray | None = None,
                  shard: tuple[int, int] = (0, 1)):
         """shard (i, n): build only the contiguous share i of n of every global batch
-        (:func:`neurocs.distributed.shard_range`; a DDP rank's rows). ``global_sizes`` holds the size of
+        (:func:`neurocs.collective.shard_range`; a DDP rank's rows). ``global_sizes`` holds the size of
         each global batch."""
         n = len(labels) if indices is None else len(indices)
         base = np.arange(len(labels)) if indices is None else np.asarray(indices)
         if augment:
-            order = base[np.random.default_rng([seed, epoch, 7]).permutation(n)]
+            order = base[seeds.rng(seed, epoch, 7).permutation(n)]
         else:
             order = base
         bs = int(batch_size)
@@ -287,7 +288,7 @@ class BatchLoader:
         self.shard = (int(shard[0]), int(shard[1]))
         self._positions = None                          # positions into order of each (sharded) batch
         if self.shard[1] > 1:
-            from neurocs.distributed import shard_range
+            from neurocs.collective import shard_range
             self._positions = []
             for k, g in enumerate(self.global_sizes):
                 a, b = shard_range(g, *self.shard)

@@ -27,6 +27,7 @@ import torch
 
 from neurocs import collective as C
 from neurocs import geometry as geo
+from neurocs import seeds
 from neurocs.atomic import atomic_torch_save
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.labels_h5 import label_file_name
@@ -161,8 +162,8 @@ def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, 
     model.eval()
     params = CropParams.from_config(sec, augment=False)
     loader = BatchLoader(images, labels, params, batch_size, augment=False, drop_last=False, prefetch=0)
-    rng = np.random.default_rng([seed, 99])
-    gen = torch.Generator().manual_seed(seed + 99)
+    rng = seeds.rng(seed, 99)
+    gen = torch.Generator().manual_seed(seeds.stage3_eval_pnp_seed(seed))
     errs, ious_mask, score_pred, score_true = [], [], [], []
     opts = pnp_options(sec)
     for batch in loader:
@@ -266,8 +267,8 @@ def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch:
     loader = BatchLoader(images, labels, CropParams.from_config(sec, augment=True), sec.batch_size, seed=seed,
                          epoch=epoch, augment=True, drop_last=True, num_workers=sec.num_workers,
                          prefetch=sec.prefetch, shard=(shard.index, shard.count))
-    rng = np.random.default_rng([seed, epoch, 11])
-    gen = torch.Generator().manual_seed(seed * 100003 + epoch + 1_000_003 * shard.index)
+    rng = seeds.rng(seed, epoch, 11)
+    gen = torch.Generator().manual_seed(seeds.stage3_pnp_seed(seed, epoch, shard.index))
     total = steps_per_epoch * sec.epochs
     sums, n = np.zeros(5), 0
     t0 = time.perf_counter()

@@ -36,6 +36,7 @@ if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 from neurocs import distributed as D  # noqa: E402
+from neurocs import seeds  # noqa: E402
 from neurocs.config import load_config  # noqa: E402
 from neurocs.pipeline import DataSource, StageContext  # noqa: E402
 
@@ -313,8 +314,8 @@ def _reference_per_shard_epoch(sec, labels, images, world_size: int, seed: int =
     steps = max(1, len(labels) // sec.batch_size)
     loader = BatchLoader(images, labels, CropParams.from_config(sec, augment=True), sec.batch_size, seed=seed,
                          epoch=0, augment=True, drop_last=True, prefetch=0)
-    rng = np.random.default_rng([seed, 0, 11])
-    gens = [torch.Generator().manual_seed(seed * 100003 + 0 + 1_000_003 * r) for r in range(world_size)]
+    rng = seeds.rng(seed, 0, 11)
+    gens = [torch.Generator().manual_seed(seeds.stage3_pnp_seed(seed, 0, r)) for r in range(world_size)]
     core = ShardLoss(model, sec, pnp_options(sec), 1)
     sums = np.zeros(5)
     for k, batch in enumerate(loader):

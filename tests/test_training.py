@@ -56,3 +56,19 @@ def test_atomic_write_leaves_old_file_or_new_and_no_temporary(tmp_path):
             tmp.write_text("half")
             1 / 0
     assert p.read_text() == "one" and sorted(x.name for x in p.parent.iterdir()) == ["f.txt"]
+
+
+def test_seeds_are_seed_sequence_streams():
+    import numpy as np
+
+    from neurocs import seeds
+    a = seeds.rng(3, 1, 11).standard_normal(4)
+    assert np.array_equal(a, np.random.default_rng([3, 1, 11]).standard_normal(4))   # same stream
+    assert not np.array_equal(a, seeds.rng(3, 1, 12).standard_normal(4))
+    # names are stable words: the same name gives the same seed, another name another one
+    assert seeds.torch_seed(0, "val/pnp") == seeds.torch_seed(0, "val/pnp") != seeds.torch_seed(0, "val/oracle")
+    assert 0 <= seeds.torch_seed(5, 2) < 2 ** 63
+    g1, g2 = seeds.torch_generator(1, "x"), seeds.torch_generator(1, "x")
+    assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
+    with pytest.raises(ValueError, match=">= 0"):
+        seeds.rng(0, -1)

@@ -1,0 +1,61 @@
+"""Random streams: the one convention (docs/DESIGN.md §2).
+
+Every random stream of the pipeline is derived from ``run.seed`` and a *purpose* (a few integers or
+strings naming what it is for) through ``np.random.SeedSequence([seed, *purpose])``, so streams are
+independent of each other, of the number of processes and of the order in which they are created.
+
+* :func:`rng` — a numpy Generator (``np.random.default_rng([seed, *purpose])`` is the same stream);
+* :func:`torch_seed` / :func:`torch_generator` — the first 63 bits of the sequence's state, for torch.
+
+Two torch seeds of stage 3 predate this module and are kept as they are, so the measured figures of the
+README stay reproducible bit for bit: :func:`stage3_pnp_seed` (the in-loop PnP's random proposals) and
+:func:`stage3_eval_pnp_seed` (validation). Move them onto :func:`torch_seed` together with a re-measured
+default run.
+"""
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_pnp_seed", "stage3_eval_pnp_seed"]
+
+
+def _word(x) -> int:
+    if isinstance(x, str):         # a name: its first 8 bytes of sha256 (stable across runs and machines)
+        return int.from_bytes(hashlib.sha256(x.encode()).digest()[:8], "little")
+    x = int(x)
+    if x < 0:
+        raise ValueError(f"seed words must be >= 0, got {x}")
+    return x
+
+
+def seed_sequence(seed: int, *purpose) -> np.random.SeedSequence:
+    """SeedSequence([seed, *purpose]); purpose words are non-negative ints or strings."""
+    return np.random.SeedSequence([_word(seed), *(_word(p) for p in purpose)])
+
+
+def rng(seed: int, *purpose) -> np.random.Generator:
+    """The numpy stream of (seed, *purpose)."""
+    return np.random.default_rng(seed_sequence(seed, *purpose))
+
+
+def torch_seed(seed: int, *purpose) -> int:
+    """A torch seed (63 bits) for the stream (seed, *purpose)."""
+    return int(seed_sequence(seed, *purpose).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def torch_generator(seed: int, *purpose, device="cpu"):
+    import torch
+    return torch.Generator(device=device).manual_seed(torch_seed(seed, *purpose))
+
+
+def stage3_pnp_seed(seed: int, epoch: int, rank: int) -> int:
+    """The torch seed of the stage-3 training PnP's proposals in ``epoch`` on ``rank`` (each rank solves
+    its own rows with a generator of its own). Kept from before this module (see the module docstring)."""
+    return int(seed) * 100003 + int(epoch) + 1_000_003 * int(rank)
+
+
+def stage3_eval_pnp_seed(seed: int) -> int:
+    """The torch seed of the stage-3 validation PnP (kept; see the module docstring)."""
+    return int(seed) + 99
