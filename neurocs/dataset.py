@@ -28,9 +28,7 @@ from neurocs import geometry as geo
 from neurocs import kins, kitti
 from neurocs.configs.run import DatasetConfig
 
-MIN_HEIGHT = (40.0, 25.0, 25.0)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.30, 0.50)
+from neurocs.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
 NOCS_MARGIN = 0.02  # a 3D point is "inside the box" if its NOCS is within 0.5 + this margin
 MIN_MASK_FRACTION = 0.5  # instance_format kins: fewer instance rows with a mask than this is an error
 

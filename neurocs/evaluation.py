@@ -72,9 +72,7 @@ __all__ = ["EvalResult", "evaluate", "evaluate_dirs", "format_table", "plot_pr_c
            "MIN_HEIGHT", "MAX_OCCLUSION", "MAX_TRUNCATION", "N_SAMPLE_PTS", "METRICS", "DIFFICULTIES",
            "GROUPS", "min_overlaps_for"]
 
-MIN_HEIGHT = (40, 25, 25)            # px, easy / moderate / hard
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.3, 0.5)
+from neurocs.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
 N_SAMPLE_PTS = 41
 DIFFICULTIES = ("easy", "moderate", "hard")
 METRICS = ("bbox", "bev", "3d")       # plus "aos", computed with the bbox matching

@@ -135,7 +135,14 @@ def _ap(variant: dict, metric: str = "3d", diff: str = "moderate") -> float | No
 
 
 def _legacy_counts(name: str, split_metrics: dict) -> dict | None:
-    """Counts of today's stage-4 metrics (``solve`` / ``oracle_solve``) in the new counts shape."""
+    """Counts from stage 4's metrics in the counts shape: ``<split>.counts.<variant>`` (``pnp``,
+    ``detector``, ``detector_why``) where present, else the student / oracle ``solve`` tallies."""
+    per = split_metrics.get("counts")
+    if isinstance(per, dict) and isinstance(per.get(name), dict) and "pnp" in per[name]:
+        c = per[name]
+        why = c.get("failed") if isinstance(c.get("failed"), dict) else c.get("detector_why")
+        return {"pnp": int(c["pnp"]), "detector": int(c.get("detector", 0)),
+                "failed": {k: int(v) for k, v in (why or {}).items() if isinstance(v, (int, float))}}
     if name in ("pnp", "pnp_fusion", "pnp_fusion_no_score"):
         solve = split_metrics.get("solve")
     elif name in ("oracle_pnp", "oracle_pnp_fusion"):
@@ -146,7 +153,7 @@ def _legacy_counts(name: str, split_metrics: dict) -> dict | None:
         return None
     failed = {k: int(v) for k, v in solve.items()
               if k not in ("solved", "unsolved", "attempted", "solve_seconds", "detections_per_s", "mean_points",
-                           "fusion_k_median") and isinstance(v, (int, float)) and v}
+                           "fusion_k_median", "lm_hit_iteration_cap") and isinstance(v, (int, float)) and v}
     return {"pnp": int(solve["solved"]), "detector": int(solve.get("unsolved", sum(failed.values()))),
             "failed": failed}
 
@@ -237,19 +244,30 @@ def _quality_all(quality: Any, split: str, source: str) -> dict | None:
 
 
 def limit_sentence(ap: dict[str, float | None], label_cm: float | None, student_cm: float | None,
-                   counts: dict | None, analysis: Any = None) -> str:
+                   counts: dict | None, analysis: Any = None, swaps: dict[str, float | None] | None = None) -> str:
     """One sentence, computed from the figures, on what limits NeurOCS against its bound.
 
     ap: {"base", "primary", "oracle"} AP40 3D Moderate; label_cm / student_cm: median NOCS error (cm) of the
     stage-2 labels and of the student against the exact NOCS; counts: the primary variant's
     {"pnp", "detector", "failed"}; analysis: stage 4's analysis.json (a string under "limit", "finding",
-    "headline" or "summary" is used as it is)."""
+    "headline" or "summary" is used as it is); swaps: {"depth": AP, "yaw": AP, ...} of the variants that
+    swap one true value into NeurOCS's boxes (``swap_true_<what>``), the error-analysis evidence."""
     if isinstance(analysis, dict):
         for k in ("limit", "finding", "headline", "summary"):
             if isinstance(analysis.get(k), str) and analysis[k].strip():
                 return analysis[k].strip()
     base, prim, orc = ap.get("base"), ap.get("primary"), ap.get("oracle")
     parts = []
+    swaps = {k: v for k, v in (swaps or {}).items() if v is not None}
+    if swaps and prim is not None:
+        best = max(swaps, key=lambda k: swaps[k])
+        others = ", ".join(f"true {k}: {v:.2f}" for k, v in swaps.items() if k != best)
+        if swaps[best] > prim:
+            parts.append(f"the {best} error limits it most: with the true {best} swapped in, NeurOCS reaches "
+                         f"{swaps[best]:.2f} instead of {prim:.2f}" + (f" ({others})" if others else ""))
+        else:
+            parts.append(f"no single swapped-in true value (" + ", ".join(f"{k}: {v:.2f}" for k, v in swaps.items())
+                         + f") lifts NeurOCS above {prim:.2f}: the errors compound")
     if orc is not None and base is not None and orc <= base:
         parts.append(f"even exact NOCS (oracle {orc:.2f}) does not beat the base detector ({base:.2f}), so the limit "
                      f"is downstream of the NOCS (PnP, score and fusion on these detections), not the student")
@@ -287,11 +305,13 @@ def headline(variants: dict[str, dict], primary: str | None, label_cm, student_c
            "ratio_primary_to_base": (ap["primary"] / ap["base"]) if ap["primary"] is not None and ap["base"] else None,
            "ratio_oracle_to_base": (ap["oracle"] / ap["base"]) if ap["oracle"] is not None and ap["base"] else None}
     counts = variants[prim].get("counts") if prim else None
-    fig["limit"] = limit_sentence(ap, label_cm, student_cm, counts, analysis)
+    swaps = {n[len("swap_true_"):]: _ap(v) for n, v in variants.items() if n.startswith("swap_true_")}
+    fig["swaps_ap40_3d_moderate"] = swaps
+    fig["limit"] = limit_sentence(ap, label_cm, student_cm, counts, analysis, swaps)
     lines = []
     if prim and base and ap["primary"] is not None and ap["base"] is not None:
         verdict = "beats" if ap["primary"] > ap["base"] else "does not beat"
-        lines.append(f"**NeurOCS ({VARIANT_TITLES.get(prim, prim)}) {verdict} its base detector: "
+        lines.append(f"**NeurOCS (`{prim}`) {verdict} its base detector: "
                      f"{ap['primary']:.2f} vs {ap['base']:.2f} AP40 3D Moderate, {_ratio(ap['primary'], ap['base'])}"
                      f" the detector.**")
     if orc and ap["oracle"] is not None:
@@ -418,8 +438,14 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
 
 
 def config_differences(cfg: PipelineConfig) -> list[tuple[str, Any, Any]]:
-    """(key, default, this run's value) for every field that differs from the dataclass defaults."""
-    mine, default = _flat(to_plain(cfg)), _flat(to_plain(PipelineConfig()))
+    """(key, default, this run's value) for every field that differs from the defaults (the dataclass
+    defaults, relative paths resolved against the current folder as ``load_config(None)`` does)."""
+    from neurocs.config import load_config
+    try:
+        defaults = load_config(None)
+    except Exception:  # noqa: BLE001
+        defaults = PipelineConfig()
+    mine, default = _flat(to_plain(cfg)), _flat(to_plain(defaults))
     return [(k, default.get(k), v) for k, v in mine.items() if default.get(k) != v]
 
 
@@ -594,12 +620,48 @@ def _stage4(lines, assets, s: StageData, root: Path, variants: dict[str, dict[st
     if an is not None or (s.path and any(s.path.glob("analysis/*.png"))):
         lines += ["### Error analysis", ""]
         if isinstance(an, dict):
+            lines += _analysis_tables(an)
             flat = [(k, v) for k, v in an.items() if isinstance(v, (str, int, float)) and not isinstance(v, bool)]
             if flat:
                 lines += ["| item | value |", "|---|---|"]
                 lines += [f"| {k} | {_f(v, 3) if isinstance(v, float) else v} |" for k, v in flat[:30]] + [""]
             lines += [f"Full analysis: {_link(root, s, 'analysis.json')}.", ""]
         _pictures(lines, assets, s, ["analysis/*.png"], "Error analysis", 1000)
+
+
+ANALYSIS_COLUMNS = {  # key in analysis.json's per-variant "all" dict -> (title, format)
+    "n": ("matched cars", "{:.0f}"), "abs_depth_rel_median": ("abs. depth err, median", "{:.1%}"),
+    "abs_lateral_m_median": ("abs. lateral err, median m", "{:.2f}"), "yaw_err_deg_median": ("yaw err, median °", "{:.1f}"),
+    "flip_rate": ("flipped (>90°)", "{:.0%}"), "iou3d_mean": ("3D IoU mean", "{:.3f}"),
+    "iou3d_ge_0.7": ("3D IoU ≥ 0.7", "{:.0%}"), "iou3d_ge_0.5": ("3D IoU ≥ 0.5", "{:.0%}"),
+}
+
+
+def _analysis_tables(an: dict) -> list[str]:
+    """Per split, one row per variant of the matched cars' pose errors (``<split>.variants.<v>.all``)."""
+    out = []
+    for split, sa in an.items():
+        vs = sa.get("variants") if isinstance(sa, dict) else None
+        if not isinstance(vs, dict):
+            continue
+        alls = {n: v.get("all") for n, v in vs.items() if isinstance(v, dict) and isinstance(v.get("all"), dict)}
+        cols = [k for k in ANALYSIS_COLUMNS if any(k in a for a in alls.values())]
+        if not alls or not cols:
+            continue
+        out += [f"Pose errors of the detections matched to a GT car, split `{split}`"
+                + (f" ({sa['matched']} of {sa['detections']} detections matched)" if "matched" in sa and
+                   "detections" in sa else "") + ":", "",
+                "| variant | " + " | ".join(ANALYSIS_COLUMNS[c][0] for c in cols) + " |",
+                "|---|" + "---|" * len(cols)]
+        for n, a in alls.items():
+            cells = []
+            for c in cols:
+                v = a.get(c)
+                cells.append(ANALYSIS_COLUMNS[c][1].format(v) if isinstance(v, (int, float)) and
+                             math.isfinite(float(v)) else "–")
+            out.append(f"| `{n}` | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
 
 
 def write_report(cfg: PipelineConfig, records=None, measure_environment: bool = True) -> Path:

@@ -36,13 +36,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from neurocs import collective as D
 from neurocs.atomic import atomic_write_bytes
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.pipeline import StageContext, StageSpec
+from neurocs.progress import progress_bar
+from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 from stage1_shape import train as T
 from stage1_shape.checkpoint import build_shape_model, save_shape_model
@@ -101,7 +102,7 @@ def extract_records(ds: KittiDataset, sec, progress: bool, desc: str, max_instan
     recs: list[T.InstanceRecord] = []
     counts = {"seen": 0, "empty_mask": 0, "no_ray": 0}
     skipped: list[str] = []
-    bar = tqdm(ds.frame_ids, desc=desc, disable=not progress, unit="frame")
+    bar = progress_bar(ds.frame_ids, desc=desc, disable=not progress, unit="frame")
     for fid in bar:
         frame = ds.frame(fid)
         for v in ds.frame_instances(frame, sec.box_enlarge):
@@ -174,11 +175,9 @@ def preview_panel(model: ShapeModel, bank: T.InstanceBank, i: int, n_samples: in
     if bank.exact_valid[sl].any():
         ev = bank.exact_valid[sl].cpu().numpy()[:, None]
         tiles.append(((bank.exact_nocs[sl].cpu().numpy() + 0.5) * ev).reshape(h, w, 3))
-    sep = np.full((height, 3, 3), 255, np.uint8)
-    parts = []
-    for t in tiles:
-        parts += [_tile(t, height), sep]
-    return np.concatenate(parts[:-1], 1)
+    from neurocs.viz import titled_grid
+    titles = ["crop", "GT mask", "occupancy", "rendered RGB", "rendered NOCS", "exact NOCS"]
+    return titled_grid([[_tile(t, height) for t in tiles]], titles[:len(tiles)], pad=3)
 
 
 def _preview_indices(n: int, k: int) -> list[int]:
@@ -252,7 +251,8 @@ def run(ctx: StageContext, *, on_progress: ProgressHook | None = None, writers: 
     bank, counts = _train_bank(ctx)
     times = {"extract": (time.time() - t0, time.process_time() - c0)}
     shard = ctx.shard if ctx.shard.group else D.Shard()
-    tr = TrainingRun(ctx.work_dir, shard, step_key="step", on_progress=on_progress, writers=writers)
+    board = open_board(ctx.work_dir, enabled=shard.is_main)     # TensorBoard beside metrics.jsonl
+    tr = TrainingRun(ctx.work_dir, shard, step_key="step", on_progress=on_progress, writers=(*writers, board))
     t1, c1 = time.time(), time.process_time()
     model, resumed_from, rays_done = train(ctx, bank, tr)
     times["train"] = (time.time() - t1, time.process_time() - c1)
@@ -260,6 +260,7 @@ def run(ctx: StageContext, *, on_progress: ProgressHook | None = None, writers: 
         return {"rank": shard.index, "train_seconds": round(times["train"][0], 2)}
     t2 = time.time()
     metrics = _write_outputs(ctx, model, bank, counts, resumed_from, tr)
+    board.image_files("previews", sorted((Path(ctx.work_dir) / "previews").glob("*.png")), sec.steps)
     if ctx.data.synthetic:
         metrics["eval_train"] = _eval_dict(T.evaluate_bank(model, bank, sec.eval_n_samples, sec.eval_instances))
         del bank                 # free the training bank before the val split is extracted
@@ -273,6 +274,7 @@ def run(ctx: StageContext, *, on_progress: ProgressHook | None = None, writers: 
     if times["train"][0] > 0 and resumed_from is None:
         metrics["train_rays_per_s"] = round(rays_done / times["train"][0], 1)
     tr.finish()        # the artifact keeps model.pt; the resumable state is not needed
+    board.close()
     return metrics
 
 
@@ -312,7 +314,7 @@ def train(ctx: StageContext, bank: T.InstanceBank, tr: TrainingRun) -> tuple[Sha
     step_fn = tr.wrap(core, dev)
     model.train()
     t1, rays_done = time.time(), 0
-    bar = tqdm(total=sec.steps, initial=step, desc="stage1 train", disable=not ctx.progress, unit="step")
+    bar = progress_bar(total=sec.steps, initial=step, desc="stage1 train", disable=not ctx.progress, unit="step")
     while step < sec.steps:
         f = _set_lr(opt, sec, step)
         loss_t, share, names, rays = T.training_step_shard(

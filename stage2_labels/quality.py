@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Iterable, NamedTuple
 
 import numpy as np
-from tqdm import tqdm
+from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs import geometry as geo
 from neurocs import labels_h5
@@ -302,7 +302,7 @@ def write_panel(path: str | Path, items, scale: int = 2, max_cm: float = 20.0) -
     import cv2
     from neurocs.kitti import write_png
 
-    rows = []
+    rows, names = [], []
     for lab, view in items:
         S = lab.nocs.shape[0]
         h, w = view.visible.shape
@@ -315,16 +315,10 @@ def write_panel(path: str | Path, items, scale: int = 2, max_cm: float = 20.0) -
         ex_m = crop_resize(view.exact_mask, win, (S, S), nearest=True)
         err = nocs_error_cm(lab.nocs, ex_n, geo.dims_hwl_to_lhw(lab.box[:3]))
         tiles = [img, gt, _nocs_rgb(lab.nocs, on), _nocs_rgb(ex_n, ex_m), error_colour(err, on & ex_m & m, max_cm)]
-        tiles = [cv2.resize(t, (S * scale, S * scale), interpolation=cv2.INTER_NEAREST) for t in tiles]
-        sep = np.full((S * scale, 2, 3), 255, np.uint8)
-        row = np.concatenate(sum(([t, sep] for t in tiles), [])[:-1], 1)
-        cv2.putText(row, f"{lab.frame_id}/{lab.row}", (2, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (255, 255, 255), 1)
-        rows.append(row)
-        rows.append(np.full((2, row.shape[1], 3), 255, np.uint8))
+        rows.append([cv2.resize(t, (S * scale, S * scale), interpolation=cv2.INTER_NEAREST) for t in tiles])
+        names.append(f"{lab.frame_id}/{lab.row}")
     if not rows:
         return
-    panel = np.concatenate(rows[:-1], 0)
-    head = np.zeros((14, panel.shape[1], 3), np.uint8)
-    cv2.putText(head, f"crop | GT mask | rendered NOCS | exact NOCS | error 0-{max_cm:g} cm", (2, 10),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.3, (255, 255, 255), 1)
-    write_png(path, np.concatenate([head, panel], 0))
+    from neurocs.viz import titled_grid
+    write_png(path, titled_grid(rows, ["crop", "GT mask", "label NOCS", "exact NOCS",
+                                       f"error 0-{max_cm:g} cm"], row_titles=names))

@@ -36,7 +36,7 @@ from typing import Callable, NamedTuple, Sequence
 import h5py
 import numpy as np
 import torch
-from tqdm import tqdm
+from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs import geometry as geo
 from neurocs import labels_h5

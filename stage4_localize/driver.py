@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs import collective as D
 from neurocs import geometry as geo

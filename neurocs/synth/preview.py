@@ -56,6 +56,9 @@ def render_frame_panels(root: Path, fid: str) -> np.ndarray:
     order = np.argsort(-rect[ok, 2])  # near points drawn last
     bottom[v[order], u[order]] = cols[order]
     bottom[np.clip(v[order] + 1, 0, H - 1), u[order]] = cols[order]
+    from neurocs.viz import put_label
+    put_label(top, f"{fid}: image, instance masks, label boxes", (8, 18))
+    put_label(bottom, f"{fid}: Lidar points coloured by depth (red near, blue far)", (8, 18))
     return np.concatenate([top, bottom], 0)
 
 

@@ -254,7 +254,7 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
     complete, with ``world.json`` inside). out_dir must be new, empty or a world this generator wrote
     (then it is replaced); anything else raises :class:`WorldPathError` and nothing is deleted."""
     from neurocs.synth.detector import simulate_detections
-    from tqdm import tqdm
+    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
     out_dir = Path(os.path.abspath(Path(out_dir).expanduser()))
     validate_config(cfg)
