@@ -63,7 +63,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numba import njit
-from tqdm import tqdm
+from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs.iou import bev_boxes_from_kitti, bev_overlap_blocks, boxes7_from_kitti, overlap_3d_blocks
 from neurocs.kitti import KittiFormatError, Labels, read_label, write_png
