@@ -18,7 +18,7 @@ Every usable instance is extracted once into compact tensors (all on the trainin
 
 All resampling uses :func:`neurocs.dataset.crop_resize` over the crop's own window ``(0, 0, w, h)``, whose
 output pixel centres are :func:`neurocs.dataset.crop_pixel_centres`; rays go through exactly those image
-points (checked by :func:`crop_rays`).
+points (:func:`stage1_shape.render.rays_for_crop`).
 
 Ray sampling
 ------------
@@ -40,7 +40,7 @@ from torch import Tensor
 
 from neurocs import geometry as geo
 from neurocs.collective import shard_range
-from neurocs.dataset import InstanceView, crop_pixel_centres, crop_resize
+from neurocs.dataset import InstanceView, crop_resize
 from stage1_shape import losses as L
 from stage1_shape.encoder_input import encoder_input
 from stage1_shape.model import Latents, ShapeModel
@@ -111,21 +111,9 @@ def ray_grid_hw(window, max_side: int) -> tuple[int, int]:
 
 def crop_rays(P2, window, hw, center, ry, dims_hwl) -> tuple[np.ndarray, np.ndarray]:
     """Rays in the box's NOCS space through the pixel centres :func:`neurocs.dataset.crop_pixel_centres`
-    of ``window`` at ``hw`` -> (origin [3], dirs [h*w, 3] NOCS per metre, row-major).
-
-    Uses :func:`stage1_shape.render.rays_for_crop`; if its pixel-centre convention is shifted against the
-    dataset's (it was by half a pixel when this was written), the window is shifted so the rays pass
-    through the dataset's pixel centres, and the result is checked."""
-    want = crop_pixel_centres(window, hw).reshape(-1, 2)
+    of ``window`` at ``hw`` -> (origin [3], dirs [h*w, 3] NOCS per metre, row-major)
+    (:func:`stage1_shape.render.rays_for_crop`, the one home of crop rays)."""
     rays = rays_for_crop(P2, window, hw, center, ry, dims_hwl)
-    shift = want[0] - rays.pix_uv[0].astype(np.float64)
-    if np.abs(shift).max() > 1e-4:
-        x0, y0, x1, y1 = (float(v) for v in window)
-        rays = rays_for_crop(P2, (x0 + shift[0], y0 + shift[1], x1 + shift[0], y1 + shift[1]), hw, center,
-                             ry, dims_hwl)
-    err = np.abs(rays.pix_uv.astype(np.float64) - want).max()
-    if err > 1e-3:
-        raise AssertionError(f"ray pixel centres differ from the dataset's by {err:.3g} px (window {window})")
     return rays.origins_nocs[0], rays.dirs_nocs
 
 

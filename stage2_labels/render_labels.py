@@ -43,15 +43,9 @@ from neurocs import labels_h5
 from neurocs.dataset import InstanceView, KittiDataset, crop_pixel_centres, crop_resize, instance_view
 
 __all__ = [
-    "LabelRays", "LabelMaps", "label_rays", "render_label_maps", "render_views", "visible_mask_map",
+    "LabelMaps", "render_label_maps", "render_views", "visible_mask_map",
     "WriteStats", "write_label_file", "partial_path", "shard_file", "shard_files",
 ]
-
-
-class LabelRays(NamedTuple):
-    origins: np.ndarray   # [S*S, 3] float32 NOCS (camera 2's centre, repeated)
-    dirs: np.ndarray      # [S*S, 3] float32 NOCS per metre of ray (not unit)
-    uv: np.ndarray        # [S*S, 2] float64 image (u, v) of the map pixel centres, row-major
 
 
 class LabelMaps(NamedTuple):
@@ -60,31 +54,13 @@ class LabelMaps(NamedTuple):
     rgb: np.ndarray         # [I, S, S, 3] float32 colour composited over black, in [0, 1]
 
 
-def label_rays(P2, window, map_size: int, center, ry: float, dims_hwl) -> LabelRays:
-    """Rays through the ``map_size x map_size`` pixel centres of ``window`` in the box's NOCS space.
-
-    P2: [3, 4]; window: (x0, y0, x1, y1) image pixels; center: [3] box centre (camera frame, not the
-    bottom centre); ry: yaw; dims_hwl: [3] label order. uv = crop_pixel_centres(window, (S, S))."""
-    dims = np.asarray(dims_hwl, np.float64)
-    if dims.shape != (3,) or np.any(dims <= 0):
-        raise ValueError(f"dims_hwl must be 3 positive sizes, got {dims_hwl}")
-    S = int(map_size)
-    uv = crop_pixel_centres(window, (S, S)).reshape(-1, 2)             # [R, 2]
-    o_cam, d_cam = geo.pixel_rays_cam(uv, P2)                          # [3], [R, 3] unit
-    o_obj = geo.cam_to_obj(np.asarray(o_cam)[None], np.asarray(center, np.float64), ry)[0]
-    d_obj = d_cam @ geo.yaw_to_rotation(ry)                            # rows R^T d
-    s = geo.dims_hwl_to_lhw(dims)
-    o_n = np.broadcast_to(o_obj / s, d_obj.shape)
-    return LabelRays(o_n.astype(np.float32), (d_obj / s).astype(np.float32), uv)
-
-
 @torch.no_grad()
 def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.ndarray, map_size: int,
                       n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
     """Render label maps for I instances in one batch (only the rays that hit the box are evaluated).
 
     model: stage-1 ShapeModel (eval mode); crops: [I, 4, C, C] encoder inputs; origins, dirs: [I, S*S, 3]
-    NOCS rays (:func:`label_rays`); the rays are rendered in chunks of at most ``max_points`` samples
+    NOCS rays (:func:`stage1_shape.render.rays_for_crop`); the rays are rendered in chunks of at most ``max_points`` samples
     (over all I instances). Latents are the posterior means."""
     from stage1_shape.render import render_instances
 
@@ -172,10 +148,12 @@ def render_views(model, enc_views: Sequence[InstanceView], label_views: Sequence
     if not label_views:
         z = np.zeros((0, S, S), np.float32)
         return LabelMaps(np.zeros((0, S, S, 3), np.float32), z, np.zeros((0, S, S, 3), np.float32))
+    from stage1_shape.render import rays_for_crop
     crops = np.stack([encoder_input(v, crop_size) for v in enc_views])
-    rays = [label_rays(v.P2, v.window, S, v.center, v.ry, v.dims) for v in label_views]
-    return render_label_maps(model, crops, np.stack([r.origins for r in rays]), np.stack([r.dirs for r in rays]),
-                             S, n_samples, device, max_points)
+    # the crop-ray convention has one home: stage 1's renderer (stage 2 renders stage 1's model)
+    rays = [rays_for_crop(v.P2, v.window, (S, S), v.center, v.ry, v.dims) for v in label_views]
+    return render_label_maps(model, crops, np.stack([r.origins_nocs for r in rays]),
+                             np.stack([r.dirs_nocs for r in rays]), S, n_samples, device, max_points)
 
 
 # ------------------------------------------------------------------------------------------------------

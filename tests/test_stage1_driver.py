@@ -268,7 +268,7 @@ def test_tiny_run_outputs(tiny_run, views):
     assert len(pngs) == 2
     import cv2
     img = cv2.imread(str(pngs[0]))
-    assert img.shape[0] == 128 and img.shape[1] > 5 * 128 * 0.5      # 6 tiles (with exact NOCS)
+    assert 128 <= img.shape[0] <= 128 + 40 and img.shape[1] > 5 * 128 * 0.5   # 6 tiles of 128 px (+ titles)
     assert len(m["mesh_triangles"]) == 2 and "canonical" in m["mesh_triangles"]
     for name, tris in m["mesh_triangles"].items():   # a file exactly for the non-empty meshes
         assert (work / "meshes" / f"{name}.ply").is_file() == (tris > 0)

@@ -22,11 +22,11 @@ from neurocs.dataset import KittiDataset, crop_pixel_centres, crop_resize, insta
 from neurocs.pipeline import DataSource, StageContext
 from stage1_shape.checkpoint import save_shape_model
 from stage1_shape.model import ShapeModel
-from stage1_shape.render import crop_pixel_uv, rays_for_crop, render_instances, render_rays_reference
+from stage1_shape.render import rays_for_crop, render_instances, render_rays_reference
 from stage2_labels import quality as Q
 from stage2_labels.driver import STAGE, run
 from stage2_labels.inspect import instance_cloud, inspect_cmd
-from stage2_labels.render_labels import (label_rays, partial_path, render_label_maps, render_views,
+from stage2_labels.render_labels import (partial_path, render_label_maps, render_views,
                                          write_label_file)
 
 W, H = 160, 64
@@ -139,24 +139,17 @@ def _write(world, path, model, *, on_progress=None, B=2, S=12, split="train"):
 
 
 # ---------------------------------------------------------------------------------------------- rays
-def test_label_rays_pixel_centres():
+def test_label_rays_are_stage1_crop_rays_through_the_map_pixel_centres():
     win, S = (37, 11, 61, 29), 6
     center, ry, dims = np.array([0.5, 0.8, 9.0]), 0.4, np.array([1.5, 1.7, 4.0])
-    r = label_rays(P2, win, S, center, ry, dims)
-    assert np.array_equal(r.uv, crop_pixel_centres(win, (S, S)).reshape(-1, 2))
+    r = rays_for_crop(P2, win, (S, S), center, ry, dims)
+    assert np.allclose(r.pix_uv, crop_pixel_centres(win, (S, S)).reshape(-1, 2), atol=1e-4)
     # every ray point, taken back to the camera frame, projects onto its pixel centre
     lhw = geo.dims_hwl_to_lhw(dims)
     for t in (3.0, 9.0):
-        x_cam = geo.obj_to_cam((r.origins + t * r.dirs) * lhw, center, ry)
+        x_cam = geo.obj_to_cam((r.origins_nocs + t * r.dirs_nocs) * lhw, center, ry)
         uv, _ = geo.project_rect_to_image(x_cam, P2)
-        assert np.abs(uv - r.uv).max() < 1e-3
-    # the same ray math as stage 1's rays_for_crop, once its pixel convention is accounted for
-    shift = crop_pixel_uv(win, (S, S)) - crop_pixel_centres(win, (S, S)).reshape(-1, 2)
-    dx = float(shift[0, 0])
-    assert np.allclose(shift, 0.0)   # one pixel convention in the whole project
-    s1 = rays_for_crop(P2, (win[0] - dx, win[1] - dx, win[2] - dx, win[3] - dx), (S, S), center, ry, dims)
-    assert np.allclose(s1.pix_uv, r.uv, atol=1e-4)
-    assert np.allclose(s1.dirs_nocs, r.dirs, atol=1e-6) and np.allclose(s1.origins_nocs, r.origins, atol=1e-6)
+        assert np.abs(uv - r.pix_uv).max() < 1e-3
 
 
 def test_batched_render_equals_single_and_reference(world):
@@ -173,21 +166,21 @@ def test_batched_render_equals_single_and_reference(world):
         assert np.allclose(one.nocs[0], maps.nocs[k], atol=1e-5) and np.allclose(one.occupancy[0], maps.occupancy[k], atol=1e-6)
     # packing only the rays that hit the box changes nothing: stage 1's renderer over all rays
     from stage1_shape.encoder_input import encoder_input
-    rays = [label_rays(v.P2, v.window, S, v.center, v.ry, v.dims) for v in views]
-    assert not all(geo.ray_box_intersection_obj(r.origins, r.dirs, 0.5)[2].all() for r in rays)   # some miss
+    rays = [rays_for_crop(v.P2, v.window, (S, S), v.center, v.ry, v.dims) for v in views]
+    assert not all(geo.ray_box_intersection_obj(r.origins_nocs, r.dirs_nocs, 0.5)[2].all() for r in rays)   # some miss
     lat_all = model.encode(torch.from_numpy(np.stack([encoder_input(v, 16) for v in views])), sample=False)
     with torch.no_grad():
-        out = render_instances(model, lat_all, torch.from_numpy(np.stack([r.origins for r in rays])),
-                               torch.from_numpy(np.stack([r.dirs for r in rays])), n_samples=8, stratified=False)
+        out = render_instances(model, lat_all, torch.from_numpy(np.stack([r.origins_nocs for r in rays])),
+                               torch.from_numpy(np.stack([r.dirs_nocs for r in rays])), n_samples=8, stratified=False)
     assert np.allclose(out.occupancy.numpy().reshape(3, S, S), maps.occupancy, atol=1e-6)
     assert np.allclose(out.nocs.numpy().reshape(3, S, S, 3), maps.nocs, atol=1e-5)
     assert np.allclose(out.rgb.numpy().reshape(3, S, S, 3), maps.rgb, atol=1e-6)
     # against the slow per-ray reference renderer of stage 1, for the posterior-mean latents
     v = views[0]
     lat = model.encode(torch.from_numpy(encoder_input(v, 16)[None]), sample=False)
-    r = label_rays(v.P2, v.window, S, v.center, v.ry, v.dims)
+    r = rays_for_crop(v.P2, v.window, (S, S), v.center, v.ry, v.dims)
     ref = render_rays_reference(lambda p: tuple(t[0] for t in model.query(p[None], lat)),
-                                torch.from_numpy(r.origins), torch.from_numpy(r.dirs), 8)
+                                torch.from_numpy(r.origins_nocs), torch.from_numpy(r.dirs_nocs), 8)
     assert np.allclose(ref.occupancy.numpy().reshape(S, S), maps.occupancy[0], atol=1e-4)
     ok = ref.occupancy.numpy().reshape(S, S) > 1e-3
     assert np.allclose(ref.nocs.numpy().reshape(S, S, 3)[ok], maps.nocs[0][ok], atol=1e-3)
