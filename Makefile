@@ -2,7 +2,7 @@
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean gpu-check
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -17,3 +17,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for b in bench/bench_*.py; do $(VENV)/bin/python $$b || exit 1; done
+
+# On a machine with an NVIDIA GPU: CUDA torch into .venv, then CUDA tests, tiny pipeline CUDA vs CPU, PnP,
+# NCCL DDP, GPU throughput; one table in runs/gpu_check.md; non-zero on a mismatch. No GPU: one line, exit 0.
+gpu-check:
+	bash scripts/gpu_check.sh

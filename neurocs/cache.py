@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from neurocs import __version__
-from neurocs.kitti import atomic_write_text
+from neurocs.atomic import atomic_write_text
 
 MANIFEST = "manifest.json"
 

@@ -12,13 +12,14 @@
 from __future__ import annotations
 
 import json
-import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from neurocs.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (the one home; re-exported)
 
 LABEL_COLUMNS = 15
 RESULT_COLUMNS = 16
@@ -145,13 +146,6 @@ def format_label_rows(labels: Labels, with_score: bool) -> str:
     return "".join(line + "\n" for line in lines)
 
 
-def atomic_write_text(path, text: str) -> None:
-    """Write via a temporary file and rename, so a reader never sees a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def write_label(path, labels: Labels, with_score: bool = False) -> None:
@@ -229,11 +223,7 @@ def read_velodyne(path) -> np.ndarray:
 
 
 def write_velodyne(path, pts: np.ndarray) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    np.ascontiguousarray(pts, dtype=np.float32).tofile(tmp)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, np.ascontiguousarray(pts, dtype=np.float32).tobytes())
 
 
 def read_image(path) -> np.ndarray:
@@ -257,9 +247,7 @@ def write_png(path, array: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, 3])
     if not ok:
         raise IOError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def read_split(path) -> list[str]:

@@ -7,13 +7,13 @@ Every write goes to a temporary file in the same folder and is renamed with ``os
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn as nn
 
+from neurocs.atomic import atomic_torch_save  # the one home of atomic writes (re-exported)
 from stage1_shape.model import ShapeModel
 
 __all__ = ["model_kwargs", "build_shape_model", "save_shape_model", "load_shape_model", "atomic_torch_save",
@@ -44,19 +44,6 @@ def build_shape_model(kwargs: dict[str, Any]) -> ShapeModel:
     kw = dict(kwargs)
     kw["levels"] = tuple(kw["levels"])
     return ShapeModel(**kw)
-
-
-def atomic_torch_save(obj, path) -> None:
-    """torch.save to a temporary file beside ``path``, then os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def save_shape_model(path, model: ShapeModel, meta: dict) -> None:
