@@ -129,15 +129,14 @@ def step_tests(log: Path) -> list[Row]:
 
 def step_tiny(work: Path, log: Path) -> tuple[list[Row], dict]:
     cli = [PY, "-m", "neurocs.cli"]
-    sh(cli + tiny_args(work, "runs_cpu", "cpu") + ["synth", "--out", str(work / "warm"), "--frames", "1", "--seed", "0"],
-       60, log)                                     # compile numba kernels once
-    procs = {}
-    for dev in ("cpu", "cuda"):                     # both at once: the CPU run does not need the GPU
+    prep = ("import sys; from neurocs.config import load_config; from neurocs.pipeline import prepare_data; "
+            "prepare_data(load_config(sys.argv[1], sys.argv[2:]), progress=False)")
+    sh([PY, "-c", prep, str(REPO / "configs" / "tiny.yaml"), f"dataset.root={work / 'data'}"], 120, log)
+    procs = {}                                      # the shared world exists: both runs at once (CPU needs no GPU)
+    for dev in ("cpu", "cuda"):
         f = open(work / f"tiny_{dev}.log", "w")
         procs[dev] = (subprocess.Popen(cli + tiny_args(work, f"runs_{dev}", dev) + ["run", "--stages", "all"], cwd=REPO,
                                        stdout=f, stderr=subprocess.STDOUT), f, time.time())
-        if dev == "cpu":
-            time.sleep(20)                          # let the CPU run generate the shared synthetic world first
     rows, out = [], {}
     for dev, (p, f, t0) in procs.items():
         try:
