@@ -37,6 +37,8 @@ from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_te
 
 from .data import BatchLoader, CropParams, ImageCache, LabelSet
 from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
+from neurocs.hw import resolve_bf16
+
 from .model import Student, load_pretrained_backbone
 from .panels import write_student_panels
 
@@ -44,9 +46,13 @@ __all__ = ["STAGE", "run", "train_student", "train_step", "evaluate_student", "e
            "ShardLoss", "compute_losses", "loss_denominators"]
 
 
-def build_student(sec) -> Student:
+def build_student(sec, device: str = "cpu") -> Student:
+    """The student of a stage-3 config; ``bf16: auto`` autocasts to bf16 only where ``device`` has native bf16
+    (neurocs.hw)."""
     m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
-                decoder_channels=sec.decoder_channels, score_channels=sec.score_channels, bf16=sec.bf16)
+                decoder_channels=sec.decoder_channels, score_channels=sec.score_channels,
+                bf16=resolve_bf16(sec.bf16, device))
+    m.meta["bf16"] = m.bf16
     if sec.pretrained:
         missing, _ = load_pretrained_backbone(m.backbone, sec.pretrained)
         m.meta["pretrained_missing_keys"] = len(missing)
@@ -95,7 +101,7 @@ class ShardLoss(torch.nn.Module):
         pred = model(batch.crops)
         f = torch.tensor(loss_denominators(batch), dtype=dens.dtype, device=dens.device) / dens   # exactly 1 for one rank
         lm = mask_loss(pred.fg_prob, batch.mask) * f[0]
-        ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid) * f[1]
+        ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid, sec.nocs_loss) * f[1]
         lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid) * f[2]
         ls = torch.zeros((), device=lm.device)
         if sec.score_head:
@@ -220,7 +226,7 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     shard = shard if shard.group else C.Shard()
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seed)
-    model = build_student(sec).to(device).to(memory_format=torch.channels_last)
+    model = build_student(sec, device).to(device).to(memory_format=torch.channels_last)
     if shard.distributed and torch.device(device).type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)

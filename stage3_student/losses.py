@@ -1,7 +1,10 @@
 """Losses of the student and the PnP inside the training loop (targets of the IoU score head).
 
 * mask: L2 between ``fg_prob`` and the soft GT mask, mean over all crop pixels.
-* NOCS: squared error summed over the 3 channels, mean over the pixels where the GT mask > 0.5.
+* NOCS (``kind``): ``l2`` squared error summed over the 3 channels; ``l1`` absolute error summed over the
+  channels (its minimizer is the median, so it regresses less toward the mean NOCS than L2 does: a shrunk
+  NOCS map puts the car too close through PnP); ``smooth_l1`` Huber with beta = SMOOTH_L1_BETA NOCS units
+  (L2 below, L1 above); each a mean over the pixels where the GT mask > 0.5.
 * uncertainty: Laplace negative log-likelihood of the NOCS error with one scale per pixel,
   ``mean_c( |o_c - ô_c| / sigma + log sigma )`` (+ const) with ``sigma = exp(log_sigma)`` in NOCS units, on the
   same pixels, with the predicted NOCS *detached* (the uncertainty explains the error; it cannot shrink
@@ -37,10 +40,24 @@ def mask_loss(fg_prob: Tensor, mask: Tensor) -> Tensor:
     return ((fg_prob - mask) ** 2).mean()
 
 
-def nocs_loss(nocs: Tensor, target: Tensor, valid: Tensor) -> Tensor:
-    """nocs, target [B, S, S, 3]; valid [B, S, S] bool -> sum_c squared error, mean over valid pixels."""
+SMOOTH_L1_BETA = 0.05   # NOCS units (5 % of the box size) where smooth_l1 turns from quadratic to linear
+
+
+def nocs_loss(nocs: Tensor, target: Tensor, valid: Tensor, kind: str = "l2") -> Tensor:
+    """nocs, target [B, S, S, 3]; valid [B, S, S] bool -> per-pixel error summed over the channels, mean over
+    valid pixels. kind: "l2" (squared), "l1" (absolute) or "smooth_l1" (Huber, SMOOTH_L1_BETA)."""
     v = valid.to(nocs.dtype)
-    return (((nocs - target) ** 2).sum(-1) * v).sum() / v.sum().clamp(min=1.0)
+    d = nocs - target
+    if kind == "l2":
+        e = d ** 2
+    elif kind == "l1":
+        e = d.abs()
+    elif kind == "smooth_l1":
+        a = d.abs()
+        e = torch.where(a < SMOOTH_L1_BETA, 0.5 * d ** 2 / SMOOTH_L1_BETA, a - 0.5 * SMOOTH_L1_BETA)
+    else:
+        raise ValueError(f"nocs_loss: unknown kind {kind!r} (l2, l1, smooth_l1)")
+    return (e.sum(-1) * v).sum() / v.sum().clamp(min=1.0)
 
 
 def uncertainty_nll(log_sigma: Tensor, nocs: Tensor, target: Tensor, valid: Tensor) -> Tensor:

@@ -1,0 +1,44 @@
+"""neurocs.hw (native bf16 detection) and the stage-3 NOCS loss kinds: hand-computed cases."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from neurocs import hw
+from stage3_student.losses import SMOOTH_L1_BETA, nocs_loss
+
+AMX = "processor\t: 0\nflags\t\t: fpu sse avx512f amx_bf16 amx_tile\n"
+PLAIN = "processor\t: 0\nflags\t\t: fpu sse avx512f avx512bw\n"
+ZEN4 = "processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16\n"
+
+
+def test_native_bf16_from_cpu_flags():
+    assert hw.cpu_flags(AMX) == {"fpu", "sse", "avx512f", "amx_bf16", "amx_tile"}
+    assert hw.native_bf16("cpu", AMX) and hw.native_bf16("cpu", ZEN4)
+    assert not hw.native_bf16("cpu", PLAIN) and not hw.native_bf16("cpu", "")
+    assert hw.resolve_bf16("auto", "cpu", AMX) is True and hw.resolve_bf16("auto", "cpu", PLAIN) is False
+    assert hw.resolve_bf16(True, "cpu", PLAIN) is True and hw.resolve_bf16(False, "cpu", AMX) is False
+    with pytest.raises(ValueError, match="bf16"):
+        hw.resolve_bf16("yes", "cpu", AMX)
+
+
+def test_bf16_auto_is_a_valid_config_value():
+    from neurocs.config import ConfigError, load_config
+    assert load_config(None, ["stage3.bf16=auto"]).stage3.bf16 == "auto"
+    assert load_config(None, ["stage3.bf16=true"]).stage3.bf16 is True
+    with pytest.raises(ConfigError):
+        load_config(None, ["stage3.bf16=maybe"])
+
+
+def test_nocs_loss_kinds_hand_values():
+    # two valid pixels with errors (0.1, 0, 0) and (0.02, -0.2, 0); one invalid pixel with a huge error
+    nocs = torch.tensor([[[[0.1, 0.0, 0.0], [0.02, -0.2, 0.0], [5.0, 5.0, 5.0]]]])
+    target = torch.zeros_like(nocs)
+    valid = torch.tensor([[[True, True, False]]])
+    assert nocs_loss(nocs, target, valid, "l2").item() == pytest.approx((0.01 + 0.0004 + 0.04) / 2)
+    assert nocs_loss(nocs, target, valid, "l1").item() == pytest.approx((0.1 + 0.02 + 0.2) / 2)
+    b = SMOOTH_L1_BETA   # 0.05: 0.1 and 0.2 are linear, 0.02 quadratic
+    want = ((0.1 - b / 2) + (0.5 * 0.02 ** 2 / b + 0.2 - b / 2)) / 2
+    assert nocs_loss(nocs, target, valid, "smooth_l1").item() == pytest.approx(want)
+    with pytest.raises(ValueError, match="unknown kind"):
+        nocs_loss(nocs, target, valid, "l3")
