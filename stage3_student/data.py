@@ -65,6 +65,26 @@ class LabelSet:
     def __len__(self) -> int:
         return len(self.row)
 
+    def subset(self, idx) -> "LabelSet":
+        """The instances idx (in that order)."""
+        idx = np.asarray(idx, np.int64)
+        take = lambda a: None if a is None else a[idx]  # noqa: E731
+        return LabelSet(path=self.path, frame_id=self.frame_id[idx], row=self.row[idx], window=self.window[idx],
+                        box=self.box[idx], bbox=self.bbox[idx], P2=self.P2[idx], nocs=self.nocs[idx],
+                        mask=self.mask[idx], labelled=take(self.labelled))
+
+    def frame_fraction(self, fraction: float, seed: int) -> "LabelSet":
+        """The instances of a seeded random ``fraction`` of the frames (at least one frame), in file order:
+        a learning-curve point with whole frames, so fewer instances means fewer scenes, not thinner ones."""
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"stage3.train_fraction = {fraction}: must be in (0, 1]")
+        if fraction == 1.0:
+            return self
+        frames = np.unique(self.frame_id)
+        order = np.random.default_rng(seed).permutation(len(frames))
+        keep = set(frames[order[:max(1, int(round(fraction * len(frames))))]].tolist())
+        return self.subset(np.flatnonzero([f in keep for f in self.frame_id]))
+
     @staticmethod
     def load(path: str | Path) -> "LabelSet":
         """Read a complete label file (validated by neurocs.labels_h5.open_label_file)."""

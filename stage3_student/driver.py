@@ -325,7 +325,7 @@ def run(ctx: StageContext) -> dict:
         raise FileNotFoundError(f"{train_path}: stage 3 trains on dataset.train_split = {cfg.dataset.train_split!r}, "
                                 f"but the stage-2 artifact holds {have or 'no label files'} (stage2.splits "
                                 f"{list(cfg.stage2.splits)}: list 'train' there)")
-    labels = LabelSet.load(train_path)
+    labels = LabelSet.load(train_path).frame_fraction(sec.train_fraction, cfg.run.seed)
     ds_train = KittiDataset(ctx.data.root, cfg.dataset.train_split, cfg.dataset, load_lidar=False, load_depth=False)
     images = ImageCache(ds_train.train_dir / cfg.dataset.image_dir, labels.frame_id, progress=ctx.progress)
     val_sets = {}

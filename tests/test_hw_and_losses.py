@@ -42,3 +42,24 @@ def test_nocs_loss_kinds_hand_values():
     assert nocs_loss(nocs, target, valid, "smooth_l1").item() == pytest.approx(want)
     with pytest.raises(ValueError, match="unknown kind"):
         nocs_loss(nocs, target, valid, "l3")
+
+
+def test_label_set_frame_fraction_keeps_whole_frames():
+    import numpy as np
+    from stage3_student.data import LabelSet
+    n = 10
+    fids = np.array(["a", "a", "b", "c", "c", "c", "d", "e", "e", "f"])
+    ls = LabelSet(path=None, frame_id=fids, row=np.arange(n), window=np.zeros((n, 4), np.int64),
+                  box=np.zeros((n, 7)), bbox=np.zeros((n, 4)), P2=np.zeros((n, 3, 4)),
+                  nocs=np.arange(n, dtype=np.float16)[:, None, None, None] * np.ones((1, 2, 2, 3), np.float16),
+                  mask=np.zeros((n, 2, 2), np.uint8), labelled=np.ones((n, 2, 2), bool))
+    assert ls.frame_fraction(1.0, 0) is ls
+    half = ls.frame_fraction(0.5, 3)
+    kept = set(half.frame_id.tolist())
+    assert len(kept) == 3                                        # round(0.5 * 6 frames)
+    assert all((fids == f).sum() == (half.frame_id == f).sum() for f in kept)   # whole frames
+    assert (np.diff(half.row) > 0).all()                           # file order kept
+    np.testing.assert_array_equal(half.nocs[:, 0, 0, 0], half.row.astype(np.float16))   # maps follow their rows
+    assert set(ls.frame_fraction(0.5, 3).frame_id) == kept       # seeded
+    with pytest.raises(ValueError, match="train_fraction"):
+        ls.frame_fraction(0.0, 0)

@@ -10,6 +10,7 @@ class Stage3Config:
     backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet18"  # ResNet backbone (paper: resnet50)
     pretrained: str = field(default="", metadata={"path": True})  # local ImageNet weights (.pth) for the backbone; "" = random init; never downloaded
     crop_size: int = 64  # object crops are resized to crop_size x crop_size
+    train_fraction: float = 1.0  # train on the instances of this seeded fraction of the train frames (learning curves)
     epochs: int = 24  # training epochs over the train split instances
     batch_size: int = 32  # crops per step
     lr: float = 0.002  # AdamW peak learning rate (warm-up, then cosine decay)
