@@ -40,3 +40,16 @@ def resolve_bf16(setting, device: str, cpuinfo: str | None = None) -> bool:
     if isinstance(setting, bool):
         return setting
     raise ValueError(f"bf16: {setting!r} is not true, false or auto")
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name (/proc/cpuinfo; platform's name elsewhere)."""
+    import platform
+    try:
+        text = Path("/proc/cpuinfo").read_text() if cpuinfo is None else cpuinfo
+        for line in text.splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
