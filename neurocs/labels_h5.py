@@ -37,7 +37,18 @@ import h5py
 import numpy as np
 
 SCHEMA_VERSION = 1
-MAP_DATASETS = ("nocs", "occupancy", "mask", "rgb")
+# The schema's one list of datasets: name -> (dtype, shape of one instance's entry; "S" = map_size), in the
+# order they are created. Creation, validation, reading and the tests all use this table.
+DATASETS: dict[str, tuple[object, tuple]] = {
+    "frame_id": ("S6", ()), "row": (np.int32, ()), "window": (np.int32, (4,)), "box": (np.float64, (7,)),
+    "bbox": (np.float64, (4,)), "truncated": (np.float32, ()), "occluded": (np.int8, ()), "difficulty": (np.int8, ()),
+    "P2": (np.float64, (3, 4)),
+    "nocs": (np.float16, ("S", "S", 3)), "occupancy": (np.float16, ("S", "S")), "mask": (np.uint8, ("S", "S")),
+    "rgb": (np.uint8, ("S", "S", 3)),
+    "done": (bool, ()),
+}
+MAP_DATASETS = tuple(k for k, (_, shape) in DATASETS.items() if "S" in shape)   # nocs, occupancy, mask, rgb
+INDEX_DATASETS = tuple(k for k in DATASETS if k not in MAP_DATASETS)             # the small per-instance arrays
 
 
 def label_file_name(imageset: str) -> str:
@@ -74,21 +85,15 @@ def create_label_file(path: str | Path, n: int, map_size: int, split: str, stage
     f.attrs.update(schema_version=SCHEMA_VERSION, split=split, map_size=S, stage1_key=stage1_key,
                    config=config_yaml, complete=False, num_instances=n)
     gz = dict(compression="gzip", compression_opts=compression_level)
-    f.create_dataset("frame_id", (n,), dtype="S6")
-    f.create_dataset("row", (n,), dtype=np.int32)
-    f.create_dataset("window", (n, 4), dtype=np.int32)
-    f.create_dataset("box", (n, 7), dtype=np.float64)
-    f.create_dataset("bbox", (n, 4), dtype=np.float64)
-    f.create_dataset("truncated", (n,), dtype=np.float32)
-    f.create_dataset("occluded", (n,), dtype=np.int8)
-    f.create_dataset("difficulty", (n,), dtype=np.int8)
-    f.create_dataset("P2", (n, 3, 4), dtype=np.float64)
-    c = max(n, 1)  # chunk length of the done flags
-    f.create_dataset("nocs", (n, S, S, 3), dtype=np.float16, chunks=(1, S, S, 3) if n else None, **(gz if n else {}))
-    f.create_dataset("occupancy", (n, S, S), dtype=np.float16, chunks=(1, S, S) if n else None, **(gz if n else {}))
-    f.create_dataset("mask", (n, S, S), dtype=np.uint8, chunks=(1, S, S) if n else None, **(gz if n else {}))
-    f.create_dataset("rgb", (n, S, S, 3), dtype=np.uint8, chunks=(1, S, S, 3) if n else None, **(gz if n else {}))
-    f.create_dataset("done", (n,), dtype=bool, chunks=(min(c, 4096),) if n else None)
+    for name, (dtype, shape) in DATASETS.items():
+        shape = tuple(S if d == "S" else d for d in shape)
+        if name in MAP_DATASETS:      # one instance per chunk, compressed
+            kw = dict(chunks=(1, *shape), **gz) if n else {}
+        elif name == "done":
+            kw = dict(chunks=(min(max(n, 1), 4096),)) if n else {}
+        else:
+            kw = {}
+        f.create_dataset(name, (n, *shape), dtype=dtype, **kw)
     return f
 
 
@@ -117,7 +122,7 @@ def open_label_file(path: str | Path, require_complete: bool = True) -> h5py.Fil
         if ver is None or int(ver) != SCHEMA_VERSION:
             raise LabelFileError(f"{path}: schema version {ver if ver is None else int(ver)}, this code reads version {SCHEMA_VERSION}; "
                                  "re-run stage 2 (neurocs-pipeline run --stages 2 --force)")
-        need = ("frame_id", "row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2", "done") + MAP_DATASETS
+        need = tuple(DATASETS)
         missing = [k for k in need if k not in f]
         if missing:
             raise LabelFileError(f"{path}: missing datasets {missing}")
@@ -152,6 +157,6 @@ def _read_instance(f: h5py.File, i: int) -> LabelInstance:
 
 def read_index(f: h5py.File) -> dict[str, np.ndarray]:
     """The small per-instance arrays (everything but the maps) in memory."""
-    out = {k: f[k][...] for k in ("row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2", "done")}
+    out = {k: f[k][...] for k in INDEX_DATASETS if k != "frame_id"}
     out["frame_id"] = np.array([x.decode() for x in f["frame_id"][...]])
     return out

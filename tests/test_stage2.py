@@ -234,8 +234,7 @@ def test_resume_after_interruption_is_identical(world, tmp_path):
     st = _write(world, part, model, on_progress=calls.append)
     assert st.resumed and st.rendered == 1 and calls == [1]
     with labels_h5.open_label_file(full) as a, labels_h5.open_label_file(part) as b:
-        for k in ("frame_id", "row", "window", "box", "bbox", "truncated", "occluded", "difficulty", "P2",
-                  "nocs", "occupancy", "mask", "rgb", "done"):
+        for k in labels_h5.DATASETS:
             assert np.array_equal(a[k][...], b[k][...]), k
 
 
