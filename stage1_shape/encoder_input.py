@@ -11,9 +11,7 @@ import numpy as np
 
 from neurocs.dataset import InstanceView, crop_resize
 
-__all__ = ["encoder_input", "ENCODER_CHANNELS"]
-
-ENCODER_CHANNELS = 4  # R, G, B, visible mask
+__all__ = ["encoder_input"]
 
 
 def encoder_input(view: InstanceView, crop_size: int) -> np.ndarray:
