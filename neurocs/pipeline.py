@@ -14,53 +14,14 @@ import time
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
-from neurocs import distributed as D
+from neurocs import collective as D
 from neurocs.cache import ArtifactRef, ArtifactStore
+from neurocs.collective import Shard
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
-from neurocs.distributed import Shard
-
-STAGE_ORDER = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
-
-
-class PipelineError(RuntimeError):
-    """A stage cannot run (missing input, unknown stage, ...). The message says what to do."""
-
-
-@dataclass(frozen=True)
-class DataSource:
-    """Where the stages read data: a KITTI-layout root (synthetic or real) and base-detector results."""
-    root: Path              # holds training/{image_2,label_2,calib,...} and ImageSets/
-    detections: Path        # holds <split>/NNNNNN.txt result files
-    identity: str           # hash that names this data for the cache
-    synthetic: bool         # True: <root>/exact/ holds the exact NOCS of the synthetic world
-
-
-@dataclass(frozen=True)
-class StageContext:
-    """What a stage's ``run`` receives."""
-    cfg: PipelineConfig                 # the whole resolved config (read-only)
-    section: Any                        # the stage's own config section
-    data: DataSource
-    inputs: dict[str, Path]             # upstream stage name -> its published artifact folder
-    work_dir: Path                      # write outputs (and resumable checkpoints) here
-    key: str                            # this artifact's key
-    device: str                         # "cpu" or "cuda"
-    progress: bool                      # show progress bars
-    shard: Shard = Shard()              # this process's part of the work (neurocs.distributed); Shard() = all of it
-
-
-@dataclass(frozen=True)
-class StageSpec:
-    name: str                                           # e.g. "stage1_shape"
-    number: int                                         # 1..4
-    section: str                                        # config section, e.g. "stage1"
-    inputs: Callable[[PipelineConfig], tuple[str, ...]]  # names of upstream stages it reads, given the config
-    run: Callable[[StageContext], dict]                 # does the work; returns JSON-able metrics
-    title: str = ""
-    scale: str = "none"     # how it runs on several processes: "ddp" (torchrun + DDP), "shard" (parts merged), "none" (rank 0 only)
-
+# the stage contract lives in the leaf module neurocs.stage; re-exported for callers of neurocs.pipeline
+from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
 
 def discover_stages() -> dict[str, StageSpec]:
     """Stages registered under the ``neurocs.stages`` entry point group, by name."""
