@@ -41,8 +41,8 @@ from neurocs import collective as D
 from neurocs.atomic import atomic_write_bytes
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
-from neurocs.pipeline import StageContext, StageSpec
 from neurocs.progress import progress_bar
+from neurocs.stage import StageContext, StageSpec
 from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 from stage1_shape import train as T

@@ -28,7 +28,7 @@ from neurocs import collective as D
 from neurocs import labels_h5
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
-from neurocs.pipeline import StageContext, StageSpec
+from neurocs.stage import StageContext, StageSpec
 from neurocs.splits import imageset_of
 from stage2_labels import quality as Q
 from stage2_labels.render_labels import shard_file, shard_files, write_label_file

@@ -31,7 +31,7 @@ from neurocs import seeds
 from neurocs.atomic import atomic_torch_save
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.labels_h5 import label_file_name
-from neurocs.pipeline import StageContext, StageSpec
+from neurocs.stage import StageContext, StageSpec
 from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
