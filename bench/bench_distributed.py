@@ -45,7 +45,7 @@ def worker(job: dict) -> None:
     """Runs inside torchrun (or alone): one stage's training, rank 0 writes the throughput."""
     import torch
 
-    from neurocs import distributed as D
+    from neurocs import collective as D
     from neurocs.config import load_config
     from neurocs.pipeline import DataSource, StageContext
     D.apply_threads(int(job["threads"]))          # torch, numba (the PnP in stage 3's step) and OpenCV

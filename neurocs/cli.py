@@ -149,7 +149,8 @@ def main(ctx, config_path, overrides, debug):
 @click.pass_obj
 def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, shard_text, overrides):
     """Run the pipeline: skip fresh stages, run stale or missing ones."""
-    from neurocs import distributed as D
+    from neurocs import collective as D
+    from neurocs import launch as L
     from neurocs.pipeline import run_pipeline
     cfg = obj.load(overrides)
     if nproc > 1 or nnodes > 1 or print_command:
@@ -158,17 +159,17 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
         sub = ["run", "--stages", stages] + (["--force"] if force else [])
         for ov in overrides:
             sub += ["--set", ov]
-        args = D.cli_args_for(obj.config_path, obj.overrides, sub)
+        args = L.cli_args_for(obj.config_path, obj.overrides, sub)
         try:
-            shown = D.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint)
-            launch = D.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint, launcher="python")
+            shown = L.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint)
+            launch = L.torchrun_command(nproc, args, nnodes=nnodes, rdzv_endpoint=rdzv_endpoint, launcher="python")
         except ValueError as e:
             raise click.ClickException(str(e)) from None
         if print_command:
-            click.echo(D.format_command(shown))
+            click.echo(L.format_command(shown))
             return
         import subprocess
-        click.echo(f"launching: {D.format_command(shown)}", err=True)
+        click.echo(f"launching: {L.format_command(shown)}", err=True)
         rc = subprocess.call(launch)
         if rc != 0:
             raise click.ClickException(f"torchrun exited with status {rc}")

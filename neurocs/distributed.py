@@ -26,74 +26,32 @@ Entry point under torchrun::
 
     torchrun --nproc_per_node N -m neurocs.distributed [--config F] [--set K=V ...] run --stages 1
 
-(the same arguments as ``neurocs-pipeline``; :func:`torchrun_command` builds this line).
+(the same arguments as ``neurocs-pipeline``; :func:`neurocs.launch.torchrun_command` builds this line).
+
+Layering (docs/DESIGN.md §3): this module is the torchrun *worker*, at the top beside the CLI it
+re-enters. The collective primitives the stages call are in :mod:`neurocs.collective` (the bottom
+layer); the command-line builders in :mod:`neurocs.launch`.
 """
 from __future__ import annotations
 
-import shlex
 import sys
 from pathlib import Path
 from typing import Sequence
 
-# the collective primitives live in neurocs.collective (the bottom layer); re-exported here for callers
-# written before the split
-from neurocs.collective import (Shard, all_gather_object, all_reduce_sum, apply_threads, barrier,  # noqa: F401
-                                broadcast_object, current_shard, env_rank, init_from_env, parse_shard,
-                                process_threads, shard_range)
+import click
 
-__all__ = ["torchrun_command", "format_command", "cli_args_for", "main"]
+from neurocs.cli import main as cli_main
+from neurocs.collective import init_from_env
+from neurocs.config import load_config
+from neurocs.pipeline import resolve_device
 
-
-# ----------------------------------------------------------------------------------------------------
-# Launching
-# ----------------------------------------------------------------------------------------------------
-def torchrun_command(nproc: int, cli_args: Sequence[str], *, nnodes: int = 1, rdzv_endpoint: str = "",
-                     python: str | None = None, launcher: str = "torchrun") -> list[str]:
-    """The torchrun command line that runs ``neurocs.distributed`` with the given CLI arguments.
-
-    nproc: processes per node (one per GPU); nnodes > 1 uses torchrun's c10d rendezvous at
-    ``rdzv_endpoint`` (host:port of any node; run the same command on every node). nnodes == 1 uses
-    ``--standalone`` (a local rendezvous on a free port). launcher "torchrun" prints the console script;
-    "python" uses ``<python> -m torch.distributed.run`` (the same program, guaranteed to be this venv's)."""
-    if nproc < 1:
-        raise ValueError(f"--nproc {nproc}: need at least 1")
-    if launcher == "python":
-        head = [python or sys.executable, "-m", "torch.distributed.run"]
-    else:
-        head = ["torchrun"]
-    if nnodes > 1:
-        if not rdzv_endpoint:
-            raise ValueError("several nodes need a rendezvous endpoint host:port (--rdzv-endpoint)")
-        head += [f"--nnodes={nnodes}", "--rdzv_backend=c10d", f"--rdzv_endpoint={rdzv_endpoint}",
-                 "--rdzv_id=neurocs"]
-    else:
-        head += ["--standalone", "--nnodes=1"]
-    return head + [f"--nproc_per_node={nproc}", "-m", "neurocs.distributed", *cli_args]
-
-
-def format_command(cmd: Sequence[str]) -> str:
-    return " ".join(shlex.quote(str(c)) for c in cmd)
-
-
-def cli_args_for(config_path: str | None, overrides: Sequence[str], command: Sequence[str]) -> list[str]:
-    """neurocs-pipeline arguments for a torchrun worker: the config file (absolute), the overrides, the
-    sub-command and its options."""
-    out: list[str] = []
-    if config_path:
-        out += ["--config", str(Path(config_path).resolve())]
-    for ov in overrides:
-        out += ["--set", ov]
-    return out + list(command)
+__all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """torchrun worker: join the process group (device from the config), then run the neurocs-pipeline
     command line given in argv; the ``run`` command sees the group through :func:`current_shard`."""
     import torch.distributed as dist
-
-    from neurocs.cli import main as cli_main
-    from neurocs.config import load_config
-    from neurocs.pipeline import resolve_device
 
     argv = list(sys.argv[1:] if argv is None else argv)
     cfg_path, overrides = None, []
@@ -106,7 +64,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg_path = "pipeline.yaml"
     device = resolve_device(load_config(cfg_path, overrides).run.device)
     init_from_env(device)
-    import click
     try:
         rc = cli_main.main(args=argv, prog_name="neurocs.distributed", standalone_mode=False)
     except click.ClickException as e:

@@ -1,4 +1,4 @@
-"""Scaling out (neurocs.distributed): DDP training of stages 1 and 3, frame shards of stages 2 and 4.
+"""Scaling out (neurocs.collective, neurocs.launch, the neurocs.distributed worker): DDP training of stages 1 and 3, frame shards of stages 2 and 4.
 
 Multi-process tests start real processes with torchrun's environment variables (RANK, WORLD_SIZE,
 LOCAL_RANK, MASTER_ADDR=127.0.0.1, a free MASTER_PORT) and join a gloo group over loopback; the worker is
@@ -35,9 +35,10 @@ REPO = HERE.parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from neurocs import distributed as D  # noqa: E402
+from neurocs import collective as D  # noqa: E402
 from neurocs import seeds  # noqa: E402
 from neurocs.config import load_config  # noqa: E402
+from neurocs.launch import torchrun_command  # noqa: E402
 from neurocs.pipeline import DataSource, StageContext  # noqa: E402
 
 # The tiny stage-1 configuration of tests/test_stage1_driver.py, with 4 instances per step (2 per rank).
@@ -160,7 +161,7 @@ def test_shard_range_tiles_in_order():
 
 
 def test_process_threads_share_the_cores_of_a_node(monkeypatch):
-    from neurocs.distributed import Shard, process_threads
+    from neurocs.collective import Shard, process_threads
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
     assert process_threads(2, Shard()) == 2                      # not under torchrun: the whole count
     assert process_threads(2, Shard(0, 2, True)) == 1            # 2 threads shared by 2 processes
@@ -176,7 +177,7 @@ def test_apply_threads_sets_torch_numba_and_opencv():
     pytest.importorskip("numba")
     code = ("import numpy as np, torch, cv2, numba\n"
             "torch.get_num_threads()\n"
-            "from neurocs.distributed import apply_threads\n"
+            "from neurocs.collective import apply_threads\n"
             "apply_threads(1)\n"
             "f = numba.njit(parallel=True)(lambda a: a.sum())\n"
             "assert f(np.ones(64)) == 64.0\n"
@@ -190,13 +191,13 @@ def test_apply_threads_sets_torch_numba_and_opencv():
 def test_torchrun_command_and_print_command(tmp_path):
     from click.testing import CliRunner
     from neurocs.cli import main
-    cmd = D.torchrun_command(4, ["run", "--stages", "1"])
+    cmd = torchrun_command(4, ["run", "--stages", "1"])
     assert cmd == ["torchrun", "--standalone", "--nnodes=1", "--nproc_per_node=4", "-m", "neurocs.distributed",
                    "run", "--stages", "1"]
-    multi = D.torchrun_command(8, ["run"], nnodes=2, rdzv_endpoint="node0:29400")
+    multi = torchrun_command(8, ["run"], nnodes=2, rdzv_endpoint="node0:29400")
     assert "--nnodes=2" in multi and "--rdzv_endpoint=node0:29400" in multi and "--rdzv_backend=c10d" in multi
     with pytest.raises(ValueError, match="rendezvous"):
-        D.torchrun_command(8, ["run"], nnodes=2)
+        torchrun_command(8, ["run"], nnodes=2)
     cfg = tmp_path / "p.yaml"
     cfg.write_text("run:\n  name: x\n")
     r = CliRunner().invoke(main, ["--config", str(cfg), "--set", "stage1.steps=5", "run", "--stages", "1",
