@@ -13,3 +13,25 @@ def kitti_fixture() -> Path:
     if not (p / "training" / "label_2").is_dir():
         pytest.skip(f"real KITTI fixture not found at {p} (set NEUROCS_KITTI_FIXTURE)")
     return p
+
+
+TINY = REPO / "configs" / "tiny.yaml"
+
+
+def tiny_args(tmp: Path, runs: str = "runs") -> list[str]:
+    """CLI arguments of the tiny config with its runs and data folders under ``tmp``."""
+    return ["--config", str(TINY), "--set", f"run.runs_dir={tmp / runs}", "--set", f"dataset.root={tmp / 'data'}",
+            "--set", "run.progress=false"]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """The tiny config run once per session through the CLI (``run --stages all``, about 1-3 min on 2 cores):
+    (tmp folder, CLI output). Shared by tests/test_end_to_end.py and tests/test_report.py; a test that adds
+    artifacts uses other keys or another runs folder, so the tiny config's own artifacts stay as published."""
+    from click.testing import CliRunner
+    from neurocs.cli import main
+    tmp = tmp_path_factory.mktemp("e2e")
+    r = CliRunner().invoke(main, tiny_args(tmp) + ["run", "--stages", "all"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    return tmp, r.output

@@ -28,12 +28,7 @@ def _args(tmp: Path, runs: str = "runs") -> list[str]:
             "--set", "run.progress=false"]
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("e2e")
-    r = CliRunner().invoke(main, _args(tmp) + ["run", "--stages", "all"], catch_exceptions=False)
-    assert r.exit_code == 0, r.output
-    return tmp, r.output
+# tiny_run (tests/conftest.py): the tiny config run once per session, shared with tests/test_report.py
 
 
 def _artifact(tmp: Path, stage: str, runs: str = "runs") -> Path:
