@@ -535,7 +535,7 @@ def _stage1(lines, assets, s: StageData, root: Path) -> None:
 def _stage2(lines, assets, s: StageData, root: Path, train_split: str) -> float | None:
     q = s.json("quality.json")
     lines += [f"## {STAGE_TITLES[s.name]}", "",
-              "Label quality: the labels the student learns from, against the exact NOCS of the synthetic world (NOCS error × car "
+              "The label quality: the labels the student learns from, against the exact NOCS of the synthetic world (NOCS error × car "
               "size, all cars of the split); coverage = share of GT-mask pixels that get a label.", ""]
     label_cm = None
     if isinstance(q, dict):
