@@ -117,10 +117,10 @@ def tiny_args(work: Path, runs: str, device: str) -> list[str]:
 
 
 def step_tests(log: Path) -> list[Row]:
-    rc, s = sh([PY, "-m", "pytest", "-q", "-rs", "-k", "cuda or CUDA", "tests/"], 120, log)
+    rc, s = sh([PY, "-m", "pytest", "-q", "-rs", "-k", "cuda", "tests/"], 120, log)   # -k is case-insensitive
     text = log.read_text()
-    tail = text[text.rfind("$ "):]
-    skipped_cuda = "needs CUDA" in tail or "cuda" in tail.lower() and "SKIPPED" in tail
+    tail = text[text.rfind("\n$ "):]
+    skipped_cuda = any(l.startswith("SKIPPED") and "cuda" in l.lower() for l in tail.splitlines())
     ok = rc == 0 and not skipped_cuda
     return [Row("CUDA-marked tests (pytest -k cuda)", "–", f"rc {rc}, {s:.0f} s" + (", CUDA test skipped" if skipped_cuda
                                                                                     else ""), "pass, none skipped",
