@@ -41,7 +41,7 @@ from neurocs import geometry as geo
 from neurocs import kitti
 from neurocs import viz
 from neurocs.dataset import KittiDataset
-from neurocs.pipeline import PipelineError, StageContext, StageSpec
+from neurocs.stage import PipelineError, StageContext, StageSpec
 from stage4_localize import analysis as A
 from stage4_localize import localize as L
 from stage4_localize import variants as V
