@@ -119,14 +119,14 @@ def phase_frames(root: Path, args) -> dict:
 
 def _legacy_read_kins_masks(path, image_id, labels, image_shape):
     """The old path (before neurocs/kins.py): parse the whole json, then select by image_id == frame."""
-    from neurocs import kitti
+    from neurocs import kins
     data = json.loads(Path(path).read_text())
     H, W = image_shape
     anns = [a for a in data.get("annotations", []) if int(a.get("image_id", -1)) == int(image_id)]
     vis = np.zeros((len(labels), H, W), bool)
     if anns:
         for li, a in enumerate(anns[: len(labels)]):
-            vis[li] = kitti.decode_segmentation(a.get("i_segm", a.get("segmentation")), H, W)
+            vis[li] = kins.decode_segmentation(a.get("i_segm", a.get("segmentation")), H, W)
     return vis
 
 

@@ -45,9 +45,10 @@ from pathlib import Path
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from neurocs.atomic import atomic_write_text
 from neurocs.kitti import KittiFormatError, box_iou_2d
 
-__all__ = ["KINS_CATEGORIES", "KINS_NAME_TO_KITTI", "KinsAnnotation", "KinsIndex", "FrameMatch", "load_kins",
+__all__ = ["read_kins_masks", "write_kins_json", "KINS_CATEGORIES", "KINS_NAME_TO_KITTI", "KinsAnnotation", "KinsIndex", "FrameMatch", "load_kins",
            "clear_cache", "rle_encode", "rle_decode", "decode_segmentation", "box_iou_2d", "match_frame",
            "MIN_IOU", "KinsFormatError"]
 
@@ -394,3 +395,57 @@ def match_frame(index: KinsIndex, fid: str, types, bboxes, min_iou: float = MIN_
             if out[r] is None:
                 reason[r] = "low_iou"
     return FrameMatch(out, reason)
+
+
+def write_kins_json(path, frames: list[dict]) -> None:
+    """Write a KINS-2020-style json (``i_segm`` / ``a_segm`` RLE, ``a_bbox`` / ``i_bbox``, KINS category ids).
+
+    frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer
+    [, kitti_type])]} (type "Car" when left out); visible / amodal are bool masks [H, W] or uncompressed RLE
+    dicts (:func:`rle_encode`). ``bbox`` is the label's 2D box x1 y1 x2 y2 (written as x, y, w, h)."""
+    def rle(m):
+        return m if isinstance(m, dict) else rle_encode(m)
+
+    def vis_box(r):
+        x, y, w, h = mask_utils.toBbox(_to_rle(r, *r["size"])).tolist()
+        return [float(x), float(y), float(w), float(h)]
+
+    images, anns = [], []
+    aid = 1
+    for f in frames:
+        images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
+        for m in f["masks"]:
+            row, bbox, vis, amo, layer = m[:5]
+            ktype = m[5] if len(m) > 5 else "Car"
+            x1, y1, x2, y2 = [float(v) for v in bbox]
+            vis, amo = rle(vis), rle(amo)
+            box = [x1, y1, x2 - x1, y2 - y1]
+            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": KITTI_TO_KINS_ID.get(ktype, 8),
+                         "label_row": int(row), "bbox": box, "a_bbox": box, "i_bbox": vis_box(vis),
+                         "i_segm": vis, "a_segm": amo, "area": int(sum(vis["counts"][1::2])),
+                         "layer_order": int(layer), "iscrowd": 0})
+            aid += 1
+    cats = [{"id": k, "name": v} for k, v in KINS_CATEGORIES.items()]
+    data = {"images": images, "annotations": anns, "categories": cats}
+    atomic_write_text(path, json.dumps(data, separators=(",", ":")))
+
+
+def read_kins_masks(path, frame, labels, image_shape, min_iou: float = 0.5):
+    """Masks of one frame (``"000123"`` or 123) from a KINS json, matched to label rows of the same
+    category by 2D IoU (:func:`match_frame`; the json is parsed once per process).
+
+    Returns (visible [N, H, W] bool, amodal [N, H, W] bool, layer [N] int, -1 where unmatched)."""
+    idx = load_kins(path)
+    fid = f"{int(frame):06d}"
+    H, W = image_shape
+    n = len(labels)
+    vis = np.zeros((n, H, W), bool)
+    amo = np.zeros((n, H, W), bool)
+    layer = np.full(n, -1, np.int64)
+    m = match_frame(idx, fid, labels.type, labels.bbox, min_iou, (H, W))
+    for r, a in enumerate(m.ann):
+        if a is not None:
+            vis[r] = idx.decode(a.visible, (H, W))
+            amo[r] = vis[r] if a.amodal is a.visible else idx.decode(a.amodal, (H, W))
+            layer[r] = a.layer
+    return vis, amo, layer

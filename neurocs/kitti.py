@@ -313,27 +313,8 @@ def write_instance_png(path, ids: np.ndarray) -> None:
     write_png(path, np.asarray(ids).astype(np.uint16))
 
 
-# ---------------------------------------------------------------- KINS / COCO masks
-# The KINS reader lives in neurocs/kins.py (parsed once per process, indexed by frame, pycocotools
-# decoding); these names stay here for existing callers.
-
-def rle_encode(mask: np.ndarray) -> dict:
-    """bool [H, W] -> uncompressed COCO RLE (see :func:`neurocs.kins.rle_encode`)."""
-    from neurocs import kins
-    return kins.rle_encode(mask)
-
-
-def rle_decode(rle: dict, height: int, width: int) -> np.ndarray:
-    """COCO RLE (uncompressed or compressed) -> bool [H, W], decoded by pycocotools."""
-    from neurocs import kins
-    return kins.rle_decode(rle, height, width)
-
-
-def decode_segmentation(seg, height: int, width: int) -> np.ndarray:
-    """Polygons or COCO RLE -> bool [H, W], rasterized by pycocotools (:func:`neurocs.kins.decode_segmentation`)."""
-    from neurocs import kins
-    return kins.decode_segmentation(seg, height, width)
-
+# KINS / COCO masks: neurocs/kins.py (reading, writing: write_kins_json, rle_encode, rle_decode,
+# decode_segmentation); it imports this module, never the reverse.
 
 def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise IoU of [N, 4] and [M, 4] boxes (x1, y1, x2, y2) -> [N, M]."""
@@ -346,63 +327,6 @@ def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
-def read_kins_masks(path, frame, labels: Labels, image_shape, min_iou: float = 0.5):
-    """Masks of one frame (``"000123"`` or 123) from a KINS json, matched to label rows of the same
-    category by 2D IoU (:func:`neurocs.kins.match_frame`; the json is parsed once per process).
-
-    Returns (visible [N, H, W] bool, amodal [N, H, W] bool, layer [N] int, -1 where unmatched)."""
-    from neurocs import kins
-    idx = kins.load_kins(path)
-    fid = f"{int(frame):06d}"
-    H, W = image_shape
-    n = len(labels)
-    vis = np.zeros((n, H, W), bool)
-    amo = np.zeros((n, H, W), bool)
-    layer = np.full(n, -1, np.int64)
-    m = kins.match_frame(idx, fid, labels.type, labels.bbox, min_iou, (H, W))
-    for r, a in enumerate(m.ann):
-        if a is not None:
-            vis[r] = idx.decode(a.visible, (H, W))
-            amo[r] = vis[r] if a.amodal is a.visible else idx.decode(a.amodal, (H, W))
-            layer[r] = a.layer
-    return vis, amo, layer
-
-
-def write_kins_json(path, frames: list[dict]) -> None:
-    """Write a KINS-2020-style json (``i_segm`` / ``a_segm`` RLE, ``a_bbox`` / ``i_bbox``, KINS category ids).
-
-    frames: list of {"image_id", "file_name", "height", "width", "masks": [(row, bbox, visible, amodal, layer
-    [, kitti_type])]} (type "Car" when left out); visible / amodal are bool masks [H, W] or uncompressed RLE
-    dicts (:func:`rle_encode`). ``bbox`` is the label's 2D box x1 y1 x2 y2 (written as x, y, w, h)."""
-    from neurocs import kins
-
-    def rle(m):
-        return m if isinstance(m, dict) else rle_encode(m)
-
-    def vis_box(r):
-        x, y, w, h = kins.mask_utils.toBbox(kins._to_rle(r, *r["size"])).tolist()
-        return [float(x), float(y), float(w), float(h)]
-
-    images, anns = [], []
-    aid = 1
-    for f in frames:
-        images.append({"id": int(f["image_id"]), "file_name": f["file_name"], "height": f["height"], "width": f["width"]})
-        for m in f["masks"]:
-            row, bbox, vis, amo, layer = m[:5]
-            ktype = m[5] if len(m) > 5 else "Car"
-            x1, y1, x2, y2 = [float(v) for v in bbox]
-            vis, amo = rle(vis), rle(amo)
-            box = [x1, y1, x2 - x1, y2 - y1]
-            anns.append({"id": aid, "image_id": int(f["image_id"]), "category_id": kins.KITTI_TO_KINS_ID.get(ktype, 8),
-                         "label_row": int(row), "bbox": box, "a_bbox": box, "i_bbox": vis_box(vis),
-                         "i_segm": vis, "a_segm": amo, "area": int(sum(vis["counts"][1::2])),
-                         "layer_order": int(layer), "iscrowd": 0})
-            aid += 1
-    cats = [{"id": k, "name": v} for k, v in kins.KINS_CATEGORIES.items()]
-    data = {"images": images, "annotations": anns, "categories": cats}
-    atomic_write_text(path, json.dumps(data, separators=(",", ":")))
 
 
 def sanitize_detections(dets: Labels, path) -> tuple[Labels, list[str]]:

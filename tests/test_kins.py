@@ -64,10 +64,10 @@ def test_both_generations_frames_by_file_name(tmp_path, gen, make):
     idx = kins.load_kins(p)
     assert idx.generation == gen and set(idx.frames) == {"000007", "000003"}
     L = _labels(["Car", "Van"], [[10.4, 5.2, 29.7, 24.8], [40, 10, 55, 30]])
-    vis, amo, layer = kitti.read_kins_masks(p, 7, L, (H, W))
+    vis, amo, layer = kins.read_kins_masks(p, 7, L, (H, W))
     assert (vis[0] == _mask(10, 5, 20, 25)).all() and (amo[0] == _mask(10, 5, 30, 25)).all()
     assert layer.tolist() == [1, -1]            # the van of frame 3 is not in frame 7
-    vis, amo, layer = kitti.read_kins_masks(p, "000003", L, (H, W))
+    vis, amo, layer = kins.read_kins_masks(p, "000003", L, (H, W))
     assert layer.tolist() == [-1, 2] and (vis[1] == _mask(40, 10, 55, 20)).all()
     # the image id is not a frame: "frame 101" is not in the file
     m = kins.match_frame(idx, "000101", L.type, L.bbox)
@@ -114,19 +114,19 @@ def test_parsed_once_and_again_when_rewritten(tmp_path):
     n0 = kins.PARSES["count"]
     L = _labels(["Car"], [[10, 5, 30, 25]])
     for _ in range(5):
-        kitti.read_kins_masks(p, 7, L, (H, W))
+        kins.read_kins_masks(p, 7, L, (H, W))
     assert kins.PARSES["count"] == n0 + 1
     import os
     _write(tmp_path / "k.json", [_ann_2020(1, 101, 4, (10, 5, 30, 25), (10, 5, 12, 25))])
     os.utime(p, ns=(1, 1))                      # a different mtime: the cache key changes
-    vis, _, _ = kitti.read_kins_masks(p, 7, L, (H, W))
+    vis, _, _ = kins.read_kins_masks(p, 7, L, (H, W))
     assert kins.PARSES["count"] == n0 + 2 and vis[0].sum() == 2 * 20
 
 
 def test_plain_coco_segmentation_is_both_masks(tmp_path):
     a = {"id": 3, "image_id": 101, "category_id": 4, "segmentation": _rect(10, 5, 30, 25), "bbox": [10, 5, 20, 20]}
     p = _write(tmp_path / "k.json", [a])
-    vis, amo, _ = kitti.read_kins_masks(p, 7, _labels(["Car"], [[10, 5, 30, 25]]), (H, W))
+    vis, amo, _ = kins.read_kins_masks(p, 7, _labels(["Car"], [[10, 5, 30, 25]]), (H, W))
     assert (vis[0] == amo[0]).all() and vis[0].sum() == 400 and kins.load_kins(p).generation == "coco"
 
 
@@ -158,7 +158,7 @@ def test_truncated_json_is_named(tmp_path):
 
 def test_writer_round_trip_with_kins_ids(tmp_path):
     m = _mask(10, 5, 20, 25)
-    kitti.write_kins_json(tmp_path / "w.json", [{"image_id": 900, "file_name": "000004.png", "height": H, "width": W,
+    kins.write_kins_json(tmp_path / "w.json", [{"image_id": 900, "file_name": "000004.png", "height": H, "width": W,
                                                  "masks": [(0, [10, 5, 30, 25], m, _mask(10, 5, 30, 25), 0, "Car"),
                                                            (1, [40, 5, 50, 25], _mask(40, 5, 50, 25),
                                                             _mask(40, 5, 50, 25), 1, "Pedestrian")]}])
@@ -166,5 +166,5 @@ def test_writer_round_trip_with_kins_ids(tmp_path):
     assert [a["category_id"] for a in d["annotations"]] == [4, 2]
     assert d["annotations"][0]["i_bbox"] == [10.0, 5.0, 10.0, 20.0]     # from the visible mask
     L = _labels(["Pedestrian", "Car"], [[40, 5, 50, 25], [10, 5, 30, 25]])
-    vis, amo, layer = kitti.read_kins_masks(tmp_path / "w.json", 4, L, (H, W))
+    vis, amo, layer = kins.read_kins_masks(tmp_path / "w.json", 4, L, (H, W))
     assert (vis[1] == m).all() and (amo[1] == _mask(10, 5, 30, 25)).all() and layer.tolist() == [1, 0]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from neurocs import geometry as g
-from neurocs import kitti
+from neurocs import kins, kitti
 from neurocs.dataset import KittiDataset, crop_pixel_centres, crop_resize, crop_window, kitti_difficulty
 
 LINE = "Car 0.00 0 -1.67 657.39 190.13 700.07 223.39 1.41 1.58 4.36 3.18 2.27 34.38 -1.58"
@@ -82,22 +82,22 @@ def test_rle_and_polygon_masks_and_kins_matching(tmp_path):
     H, W = 20, 30
     m = np.zeros((H, W), bool)
     m[3:9, 5:12] = True
-    rle = kitti.rle_encode(m)
-    assert (kitti.rle_decode(rle, H, W) == m).all()
+    rle = kins.rle_encode(m)
+    assert (kins.rle_decode(rle, H, W) == m).all()
     # compressed string form (pycocotools): counts [0, 4, 596] on a 20 x 30 image is "04db0"
-    four = kitti.rle_decode({"size": [H, W], "counts": "04db0"}, H, W)
+    four = kins.rle_decode({"size": [H, W], "counts": "04db0"}, H, W)
     assert four[0:4, 0].all() and four.sum() == 4
     # polygons in pixel-edge coordinates: the 7 x 6 rectangle [5, 12] x [3, 9] covers exactly m's pixels
     # (pycocotools: a pixel is inside when its centre is; the old cv2.fillPoly of rounded vertices took 8 x 7)
-    poly = kitti.decode_segmentation([[5, 3, 12, 3, 12, 9, 5, 9]], H, W)
+    poly = kins.decode_segmentation([[5, 3, 12, 3, 12, 9, 5, 9]], H, W)
     assert (poly == m).all()
     labels = kitti.Labels.from_arrays(["Car", "Car"], [0, 0], [0, 1], [0, 0], [[20, 0, 29, 10], [5, 3, 12, 9]],
                                       [[1, 1, 1]] * 2, [[0, 0, 10]] * 2, [0, 0])
     m2 = np.zeros((H, W), bool)
     m2[0:10, 20:29] = True
-    kitti.write_kins_json(tmp_path / "k.json", [{"image_id": 7, "file_name": "000007.png", "height": H, "width": W,
+    kins.write_kins_json(tmp_path / "k.json", [{"image_id": 7, "file_name": "000007.png", "height": H, "width": W,
                                                   "masks": [(1, [5, 3, 12, 9], m, m, 2), (0, [20, 0, 29, 10], m2, m2, 1)]}])
-    vis, amo, layer = kitti.read_kins_masks(tmp_path / "k.json", 7, labels, (H, W))
+    vis, amo, layer = kins.read_kins_masks(tmp_path / "k.json", 7, labels, (H, W))
     assert (vis[1] == m).all() and (vis[0] == m2).all() and list(layer) == [1, 2]
 
 

@@ -10,6 +10,7 @@ import pytest
 
 from neurocs import geometry as G
 from neurocs import kitti as K
+from neurocs.kins import read_kins_masks
 from neurocs.configs.synth import DetectorNoiseConfig, SynthConfig
 from neurocs.synth import (OCCLUSION_THRESHOLDS, detect_frame, generate_world, is_complete, read_exact, world_identity,
                            write_preview)
@@ -116,7 +117,7 @@ def test_masks_nocs_kins_agree(world):
         np.testing.assert_array_equal(inst, ex.instance)
         assert ex.amodal.shape == (len(lab), IMAGE_H, IMAGE_W)
         assert inst.max() == len(lab)
-        vis, amo, layer = K.read_kins_masks(kins, int(fid), lab, (IMAGE_H, IMAGE_W))
+        vis, amo, layer = read_kins_masks(kins, int(fid), lab, (IMAGE_H, IMAGE_W))
         assert (layer >= 0).all(), f"{fid}: a label row has no KINS annotation"
         car_px = np.isin(inst, np.flatnonzero(lab.type == "Car") + 1)
         has_nocs = np.abs(ex.nocs).sum(-1) > 0

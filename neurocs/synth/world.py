@@ -23,6 +23,7 @@ import numpy as np
 from neurocs import geometry as G
 from neurocs import kitti as K
 from neurocs.configs.synth import SynthConfig
+from neurocs.kins import rle_encode, write_kins_json
 from neurocs.synth import render as R
 from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib, lidar_pose
 from neurocs.synth.scene import sample_layout
@@ -190,7 +191,7 @@ def make_frame(cfg: SynthConfig, index: int, root: Path) -> FrameResult:
                      ("alpha", float(G.alpha_from_ry(o.ry, loc[0], loc[2]))), ("bbox", box), ("dims", o.dims_hwl),
                      ("loc", loc), ("ry", o.ry)):
             rows[k].append(v)
-        kins.append((row, [float(x) for x in box], K.rle_encode(vis), K.rle_encode(amo), row, o.label_type))
+        kins.append((row, [float(x) for x in box], rle_encode(vis), rle_encode(amo), row, o.label_type))
     labels = K.Labels.from_arrays(**rows) if cand else K.Labels()
     nocs = cam.nocs.copy()
     nocs[instance == 0] = 0  # NOCS only on labelled (visible) car pixels
@@ -289,7 +290,7 @@ def generate_world(cfg: SynthConfig, out_dir: Path, progress: bool = True) -> No
     train, val = split_ids(cfg)
     K.write_split(part / "ImageSets" / "train.txt", train)
     K.write_split(part / "ImageSets" / "val.txt", val)
-    K.write_kins_json(part / "training" / "kins" / "instances.json", [
+    write_kins_json(part / "training" / "kins" / "instances.json", [
         {"image_id": int(r.frame_id), "file_name": f"{r.frame_id}.png", "height": IMAGE_H, "width": IMAGE_W,
          "masks": r.kins} for r in results])
     simulate_detections(cfg, part)

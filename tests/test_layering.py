@@ -1,0 +1,120 @@
+"""The import graph of the package is the layering of docs/DESIGN.md §3: no cycles (counting imports
+inside functions), and no module imports a layer above it."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
+TOP = {"neurocs.cli", "neurocs.distributed", "neurocs.ablate", "neurocs.report"}     # entry points, experiments
+# what a stage may import of an earlier stage: the model definition it loads (and its renderer)
+EARLIER_STAGE_OK = {"stage2_labels": {"stage1_shape.checkpoint", "stage1_shape.model", "stage1_shape.render",
+                                      "stage1_shape.encoder_input"},
+                    "stage4_localize": {"stage3_student.model"}}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for p in (REPO / pkg).rglob("*.py"):
+            parts = p.relative_to(REPO).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the package modules it imports anywhere in its file (module level or in functions)."""
+    mods = _modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        deps: set[str] = set()
+        pkg = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in mods else base for a in node.names]
+            else:
+                continue
+            for t in targets:
+                while t and t not in mods:          # a.b.c -> the deepest package module named
+                    t = t.rpartition(".")[0]
+                if t and t != name:
+                    deps.add(t)
+        graph[name] = deps
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out, n = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = n[0]
+        n[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _stage(m: str) -> str | None:
+    top = m.split(".")[0]
+    return top if top.startswith("stage") else None
+
+
+def test_import_graph_has_no_cycles():
+    assert _cycles(import_graph()) == []
+
+
+def test_no_module_imports_a_layer_above_it():
+    graph = import_graph()
+    bad = []
+    for m, deps in graph.items():
+        for d in deps:
+            if m.startswith("neurocs") and _stage(d):
+                bad.append(f"{m} -> {d}: the core imports no stage (stages are found through entry points)")
+            if d in TOP and m not in TOP:
+                bad.append(f"{m} -> {d}: only the top layer imports the CLI, the worker, ablate and report")
+            if d == "neurocs.pipeline" and m not in TOP:
+                bad.append(f"{m} -> {d}: stages and the core below the pipeline use neurocs.stage, not the pipeline")
+            if _stage(m) and _stage(d) and _stage(m) != _stage(d):
+                if _stage(d) > _stage(m) or d not in EARLIER_STAGE_OK.get(_stage(m), set()):
+                    bad.append(f"{m} -> {d}: a stage imports only the model definition of an earlier stage")
+    for leaf, allowed in (("neurocs.collective", set()), ("neurocs.stage", {"neurocs.collective", "neurocs.config"}),
+                          ("neurocs.training", {"neurocs.collective", "neurocs.atomic"})):
+        extra = graph[leaf] - allowed
+        if extra:
+            bad.append(f"{leaf} imports {sorted(extra)} (allowed: {sorted(allowed)})")
+    assert not bad, "\n".join(sorted(bad))
+
+
+def test_the_graph_sees_imports_inside_functions():
+    """The checks above are not vacuous: a function-level import counts, and a cycle is found."""
+    g = import_graph()
+    assert "neurocs.cli" in g["neurocs.distributed"] and "neurocs.pipeline" in g["neurocs.cli"]
+    assert "stage1_shape.render" in g["stage2_labels.render_labels"]          # imported inside a function
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
