@@ -49,13 +49,15 @@ def test_relative_paths_resolve_against_config_folder(tmp_path):
     assert Path(cfg.dataset.root) == (sub / "kitti").resolve()
 
 
-def test_dump_round_trip_and_docs():
-    cfg = load_config(REPO / "pipeline.yaml")
-    again = load_config(None, [])
-    text = dump_config(cfg)
-    data = yaml.safe_load(text)
-    assert data["stage3"]["epochs"] == cfg.stage3.epochs
+def test_dump_round_trip_and_docs(tmp_path):
+    """dump_config -> YAML file -> load_config gives back the whole config, overrides included."""
+    cfg = load_config(REPO / "pipeline.yaml", ["stage3.epochs=7", "stage2.splits=[train, val]", "run.seed=3",
+                                               "stage1.levels=[8, 16]"])
+    dumped = tmp_path / "dumped.yaml"
+    dumped.write_text(dump_config(cfg))
+    again = load_config(dumped)
+    assert again == cfg
+    assert again != load_config(REPO / "pipeline.yaml")      # the overrides survived: the comparison can fail
     rows = describe_fields(PipelineConfig)
     missing = [k for k, d, doc in rows if d and not doc]
     assert not missing, f"fields without documentation: {missing}"
-    assert again.stage1 == PipelineConfig().stage1
