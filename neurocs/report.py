@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from neurocs.config import PipelineConfig, to_plain
-from neurocs.kitti import atomic_write_text
+from neurocs.atomic import atomic_write_text
 
 __all__ = ["write_report", "collect_variants", "headline", "limit_sentence", "config_differences",
            "environment", "matmul_gflops", "StageData", "VARIANT_TITLES"]
