@@ -15,7 +15,6 @@ are fixed, so the merged file holds the same arrays as an unsharded run.
 """
 from __future__ import annotations
 
-import functools
 import json
 import sys
 import time
@@ -50,9 +49,44 @@ def stage1_key_of(folder: Path) -> str:
 
 
 def run(ctx: StageContext) -> dict:
+    """Label every split of ``stage2.splits`` (by ImageSets name), measure on the synthetic world."""
     sec = ctx.section
-    raw = sec.label_source != "nerf"
-    if raw:     # the "w/o NeRF" baselines: labels straight from Lidar or depth completion
+    write = _label_writer(ctx)
+    shard = ctx.shard
+    merges = not shard.distributed or (shard.group and shard.is_main)    # this process writes labels_<split>.h5
+    metrics: dict = {"splits": {}}
+    results = []
+    ctx.work_dir.mkdir(parents=True, exist_ok=True)
+    for split in dict.fromkeys(imageset_of(s, ctx.cfg.dataset) for s in sec.splits):     # ImageSets names
+        out = ctx.work_dir / labels_h5.label_file_name(split)
+        m = _label_split(ctx, split, out, write, merges)
+        if m is None:
+            continue            # an independent part: rank 0 / a run without --shard merges
+        metrics["splits"][split] = m
+        if ctx.data.synthetic and merges:
+            qds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, synthetic=True)
+            r = Q.evaluate_label_file(out, qds, ctx.progress, panel_count=sec.panels)
+            if r.panel_items:
+                Q.write_panel(ctx.work_dir / f"quality_{split}.png", r.panel_items)
+            results.append(r)
+            a = r.buckets.get("all")
+            if a is not None:
+                m["quality_all"] = {s: {"median_cm": v.median_cm, "p90_cm": v.p90_cm, "coverage": v.coverage}
+                                    for s, v in a.sources.items()}
+    if results:
+        Q.write_quality_json(ctx.work_dir / "quality.json", results)
+        print(Q.format_table(results), file=sys.stderr)
+    if shard.distributed:
+        metrics["shard"] = str(shard)
+        metrics["processes" if shard.group else "shards"] = shard.count
+    return metrics
+
+
+def _label_writer(ctx: StageContext):
+    """write(split, dataset, path, **kw): :func:`write_label_file` with this stage's settings (and the
+    stage-1 model, unless the labels come raw from Lidar or depth completion)."""
+    sec = ctx.section
+    if sec.label_source != "nerf":     # the "w/o NeRF" baselines
         model, crop_size, enc_enlarge, s1key = None, 0, sec.box_enlarge, f"none ({sec.label_source})"
     else:
         from stage1_shape.checkpoint import load_shape_model
@@ -62,66 +96,47 @@ def run(ctx: StageContext) -> dict:
         enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
         s1key = stage1_key_of(s1)
     config_yaml = yaml.safe_dump(to_plain(sec), sort_keys=True)
-    shard = ctx.shard
-    merges = not shard.distributed or (shard.group and shard.is_main)    # this process writes labels_<split>.h5
-    metrics: dict = {"splits": {}}
-    results = []
-    ctx.work_dir.mkdir(parents=True, exist_ok=True)
-    for split in dict.fromkeys(imageset_of(s, ctx.cfg.dataset) for s in sec.splits):     # ImageSets names
-        imageset = split
-        ds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, load_lidar=sec.label_source == "lidar",
-                          load_depth=sec.label_source == "completion", synthetic=False)
-        out = ctx.work_dir / labels_h5.label_file_name(imageset)
-        write = functools.partial(
-            write_label_file, dataset=ds, model=model, split=split, map_size=sec.map_size,
-            box_enlarge=sec.box_enlarge, encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,
-            batch_instances=sec.batch_instances, stage1_key=s1key, config_yaml=config_yaml,
-            compression_level=sec.compression_level, device=ctx.device, progress=ctx.progress,
-            extra_attrs={"imageset": imageset, "data_identity": ctx.data.identity, "label_source": sec.label_source},
-            source=sec.label_source)
-        if out.exists():     # finished before an interruption of a later split: validate, keep
-            with labels_h5.open_label_file(out) as f:
-                metrics["splits"][split] = {"instances": int(len(f["row"])), "resumed": True}
-        else:
-            t0 = time.time()
-            if shard.distributed:       # this process's block of the fixed batches -> its part file
-                part = shard_file(out, shard.index, shard.count)
-                if not part.exists():
-                    with torch.inference_mode():
-                        write(part, shard=(shard.index, shard.count))
-                D.barrier(shard)
-                if not merges:
-                    continue            # rank 0 merges; independent parts wait for a run without --shard
-            parts = shard_files(out)    # parts of this or an earlier sharded run: merged, the rest rendered
-            with torch.inference_mode():
-                st = write(out, merge_from=parts)
-            for p in parts:
-                p.unlink()
-            seconds = time.time() - t0
-            metrics["splits"][split] = {"instances": st.num_instances, "seconds": round(seconds, 3),
-                                        "instances_per_s": round(st.rendered / max(st.seconds, 1e-9), 2),
-                                        "resumed": st.resumed}
-            if parts:
-                metrics["splits"][split].update(merged_parts=len(parts), rendered_after_merge=st.rendered,
-                                                instances_per_s=round(st.num_instances / max(seconds, 1e-9), 2))
-        if ctx.data.synthetic and merges:
-            qds = KittiDataset(ctx.data.root, imageset, ctx.cfg.dataset, synthetic=True)
-            r = Q.evaluate_label_file(out, qds, ctx.progress, panel_count=sec.panels)
-            if r.panel_items:
-                Q.write_panel(ctx.work_dir / f"quality_{split}.png", r.panel_items)
-            results.append(r)
-            a = r.buckets.get("all")
-            if a is not None:
-                metrics["splits"][split]["quality_all"] = {s: {"median_cm": v.median_cm, "p90_cm": v.p90_cm,
-                                                               "coverage": v.coverage}
-                                                           for s, v in a.sources.items()}
-    if results:
-        Q.write_quality_json(ctx.work_dir / "quality.json", results)
-        print(Q.format_table(results), file=sys.stderr)
-    if shard.distributed:
-        metrics["shard"] = str(shard)
-        metrics["processes" if shard.group else "shards"] = shard.count
-    return metrics
+
+    def write(split, ds, path, **kw):
+        with torch.inference_mode():
+            return write_label_file(
+                path, ds, model, split=split, map_size=sec.map_size, box_enlarge=sec.box_enlarge,
+                encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,
+                batch_instances=sec.batch_instances, stage1_key=s1key, config_yaml=config_yaml,
+                compression_level=sec.compression_level, device=ctx.device, progress=ctx.progress,
+                extra_attrs={"imageset": split, "data_identity": ctx.data.identity, "label_source": sec.label_source},
+                source=sec.label_source, **kw)
+    return write
+
+
+def _label_split(ctx: StageContext, split: str, out: Path, write, merges: bool) -> dict | None:
+    """Write (or keep, or merge the parts of) ``out`` for one split; its metrics, or None for a part that
+    another process merges."""
+    sec, shard = ctx.section, ctx.shard
+    if out.exists():     # finished before an interruption of a later split: validate, keep
+        with labels_h5.open_label_file(out) as f:
+            return {"instances": int(len(f["row"])), "resumed": True}
+    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=sec.label_source == "lidar",
+                      load_depth=sec.label_source == "completion", synthetic=False)
+    t0 = time.time()
+    if shard.distributed:       # this process's block of the fixed batches -> its part file
+        part = shard_file(out, shard.index, shard.count)
+        if not part.exists():
+            write(split, ds, part, shard=(shard.index, shard.count))
+        D.barrier(shard)
+        if not merges:
+            return None
+    parts = shard_files(out)    # parts of this or an earlier sharded run: merged, the rest rendered
+    st = write(split, ds, out, merge_from=parts)
+    for p in parts:
+        p.unlink()
+    seconds = time.time() - t0
+    m = {"instances": st.num_instances, "seconds": round(seconds, 3),
+         "instances_per_s": round(st.rendered / max(st.seconds, 1e-9), 2), "resumed": st.resumed}
+    if parts:
+        m.update(merged_parts=len(parts), rendered_after_merge=st.rendered,
+                 instances_per_s=round(st.num_instances / max(seconds, 1e-9), 2))
+    return m
 
 
 STAGE = StageSpec(name="stage2_labels", number=2, section="stage2",

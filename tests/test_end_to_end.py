@@ -163,9 +163,12 @@ def test_sigkill_during_stages_3_and_4_then_rerun_equals_uninterrupted(tiny_run)
     assert a.keys() == b.keys()
     worst = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
     assert worst == 0.0, f"resumed student differs from the uninterrupted one by {worst}"
-    # stage 4: kill as soon as its partial folder exists (it has not finished writing then)
+    # stage 4: kill once it is writing result files (after correspondences, solving and scoring: the
+    # first variant's files exist), before its evaluation is written
     _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "4"],
-               lambda: any(stage_dir.glob("stage4_localize/.*.partial")))
+               lambda: any(stage_dir.glob("stage4_localize/.*.partial/variants/*/*/data/*.txt")))
+    part = next(stage_dir.glob("stage4_localize/.*.partial"))
+    assert any(part.glob("variants/*/*/data/*.txt")) and not (part / "eval.json").exists()
     assert not any((p / "manifest.json").exists() for p in (stage_dir / "stage4_localize").iterdir())
     r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "4"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
@@ -208,12 +211,12 @@ def test_ablate_reuses_the_run_and_reads_each_rows_own_artifacts(tiny_run):
 
 @pytest.mark.quality
 def test_quality_floors(tiny_run):
-    """Floors defended in README ("Quality floors"), for the tiny config (8 frames, 60 stage-1 steps,
-    3 student epochs): the oracle-NOCS PnP beats the base detector; the rendered labels' median NOCS error
-    is below 30 cm with > 80 % of the mask labelled; the student's median NOCS error is below 85 % of
-    that of predicting the cube centre (o = 0, measured here on the same val instances: ~1 m), so each
-    floor fails for a broken or untrained model; the default 200-frame run reaches 5.8 cm (labels) and
-    25 cm (student)."""
+    """Floors defended in README ("Quality floors"), for the tiny config (configs/tiny.yaml: 8 frames,
+    60 stage-1 steps, 40 student epochs): the oracle-NOCS PnP beats the base detector; the rendered labels'
+    median NOCS error is below 30 cm with > 80 % of the mask labelled; the student's median NOCS error is
+    below 85 % of that of predicting the cube centre (o = 0, measured here on the same val instances:
+    ~1 m), so each floor fails for a broken or untrained model; the default 200-frame run reaches 5.8 cm
+    (labels) and 25 cm (student)."""
     tmp, _ = tiny_run
     ev = json.loads((_artifact(tmp, "stage4_localize") / "eval.json").read_text())["val"]
     base = ev["base"]["AP40"]["3d"]["moderate"]
