@@ -5,10 +5,11 @@ joined by ``torch.distributed.init_process_group`` from torchrun's environment (
 ``LOCAL_RANK``, ``MASTER_ADDR``/``MASTER_PORT`` or a c10d rendezvous), backend **gloo on CPU, NCCL on
 CUDA**; the training stages wrap their step in ``torch.nn.parallel.DistributedDataParallel``.
 
-How each stage scales (the stage drivers read :class:`Shard` from ``StageContext.shard``):
+How each stage scales (the stage drivers read :class:`neurocs.collective.Shard` from ``StageContext.shard``
+and use the primitives of :mod:`neurocs.collective`):
 
 * stage 1 / stage 3 (training, DDP): every rank draws the *same* global batch from the same seeded
-  generators and computes its contiguous slice :func:`shard_range` of it; each rank's loss is its share of
+  generators and computes its contiguous slice ``shard_range`` of it; each rank's loss is its share of
   the global loss (global denominators), scaled by the world size so that DDP's gradient *average* is the
   gradient of the global loss. N processes with global batch G therefore see exactly the samples of one
   process with batch G. Only rank 0 writes checkpoints, metrics and the artifact; a resumed run loads rank
@@ -50,7 +51,7 @@ __all__ = ["main"]
 
 def main(argv: Sequence[str] | None = None) -> int:
     """torchrun worker: join the process group (device from the config), then run the neurocs-pipeline
-    command line given in argv; the ``run`` command sees the group through :func:`current_shard`."""
+    command line given in argv; the ``run`` command sees the group through :func:`neurocs.collective.current_shard`."""
     import torch.distributed as dist
 
     argv = list(sys.argv[1:] if argv is None else argv)

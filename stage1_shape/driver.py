@@ -20,7 +20,7 @@
 Everything random draws from one ``torch.Generator`` on ``ctx.device`` seeded with ``cfg.run.seed``
 (model initialization from a forked global RNG seeded likewise), so CPU runs are deterministic.
 
-Under torchrun (``ctx.shard.group``, see :mod:`neurocs.distributed`) every rank builds the same bank and
+Under torchrun (``ctx.shard.group``, see :mod:`neurocs.collective`) every rank builds the same bank and
 draws the same global batch; it computes the loss of its contiguous share of the instances
 (:func:`stage1_shape.train.training_step_shard`, global denominators, world-scaled) through
 ``DistributedDataParallel``; the logged terms are all-reduced. Rank 0 alone writes checkpoints, metrics

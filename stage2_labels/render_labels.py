@@ -269,7 +269,7 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     (:func:`raw_label_maps`; model unused, the dataset must load Lidar / depth) — the paper's "w/o NeRF" rows.
 
     shard (i, n) with n > 1: render only the contiguous block i of n of the fixed batches
-    (:func:`neurocs.distributed.shard_range` over the batch indices) and leave ``path`` as an *unfinished*
+    (:func:`neurocs.collective.shard_range` over the batch indices) and leave ``path`` as an *unfinished*
     part (not marked complete; ``path`` should be :func:`shard_file`). merge_from: parts whose done batches
     are copied into this file before rendering what is still missing. Since the batches are fixed, a file
     merged from any number of parts holds exactly the arrays of an unsharded run.
