@@ -20,6 +20,7 @@ from neurocs import collective as D
 from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.collective import Shard
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
+from neurocs.splits import imageset_of
 # the stage contract lives in the leaf module neurocs.stage; re-exported for callers of neurocs.pipeline
 from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
 
@@ -85,7 +86,7 @@ def check_inputs(cfg: PipelineConfig, data: "DataSource", names: list[str]) -> N
             if not masks.exists():
                 bad.append(f"{masks}: instance masks not found (dataset.instance_format = {ds.instance_format})")
     splits = ({ds.train_split} if nums & {1, 2, 3} else set()) | ({ds.val_split} if nums & {3, 4} else set())
-    splits |= set(cfg.stage2.splits) if 2 in nums else set()
+    splits |= {imageset_of(s, ds) for s in cfg.stage2.splits} if 2 in nums else set()   # roles -> ImageSets names
     splits |= set(cfg.stage4.splits) if 4 in nums else set()
     for sp in sorted(splits):
         f = Path(data.root) / "ImageSets" / f"{sp}.txt"
