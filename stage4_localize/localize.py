@@ -27,6 +27,7 @@ from neurocs.pnp import solve_pnp_4dof
 
 MIN_POINTS = 8          # a detection with fewer correspondences is not solved (keeps the base box)
 MIN_DEPTH = 0.5         # metres; a solved centre with t_z below this is "behind the camera" (unsolved)
+MAX_DEPTH = 200.0       # metres; a centre beyond this is no pose (KITTI's cars are labelled to ~90 m): unsolved
 MATCH_IOU = 0.5         # oracle: 2D IoU needed to match a detection to a GT row
 
 
@@ -40,12 +41,14 @@ class Status(IntEnum):
     FEW_POINTS = 2      # fewer than MIN_POINTS correspondences (e.g. no foreground in the crop)
     NON_FINITE = 4      # the solution is not finite
     BEHIND_CAMERA = 5   # t_z < MIN_DEPTH
+    BEYOND_RANGE = 7    # t_z > MAX_DEPTH (e.g. correspondences without geometry: a random student)
     OTHER_CLASS = 6     # a detection of a class we do not localize: passed through untouched, not counted
 
 
 SOLVED, NO_MATCH, FEW_POINTS = Status.SOLVED, Status.NO_MATCH, Status.FEW_POINTS
 NON_FINITE, BEHIND_CAMERA, OTHER_CLASS = Status.NON_FINITE, Status.BEHIND_CAMERA, Status.OTHER_CLASS
-FAILURES = (NO_MATCH, FEW_POINTS, NON_FINITE, BEHIND_CAMERA)
+BEYOND_RANGE = Status.BEYOND_RANGE
+FAILURES = (NO_MATCH, FEW_POINTS, NON_FINITE, BEHIND_CAMERA, BEYOND_RANGE)
 
 
 @dataclass
@@ -195,7 +198,7 @@ def solve_batched(corrs: list[Correspondences], b: np.ndarray, *, max_points: in
 
     corrs: N correspondence sets (already gathered); b [N, 3] camera-2 offsets. Detections with fewer than
     MIN_POINTS points are not attempted (status FEW_POINTS); a solution that is not finite or lies behind
-    the camera (t_z < MIN_DEPTH) gets that status; every other one is SOLVED, whether or not the LM met
+    the camera (t_z < MIN_DEPTH) or beyond MAX_DEPTH gets that status; every other one is SOLVED, whether or not the LM met
     its tolerance (``converged``). Sets larger than ``max_points`` are subsampled with :func:`subsample`."""
     N = len(corrs)
     b = np.asarray(b, np.float64).reshape(N, 3)
@@ -229,7 +232,8 @@ def solve_batched(corrs: list[Correspondences], b: np.ndarray, *, max_points: in
         yaw[idx], center[idx], cost[idx] = y, t, res.cost.double().cpu().numpy()
         finite = np.isfinite(y) & np.isfinite(t).all(1)
         with np.errstate(invalid="ignore"):
-            st = np.where(~finite, int(NON_FINITE), np.where(t[:, 2] < MIN_DEPTH, int(BEHIND_CAMERA), int(SOLVED)))
+            st = np.where(~finite, int(NON_FINITE), np.where(t[:, 2] < MIN_DEPTH, int(BEHIND_CAMERA),
+                          np.where(t[:, 2] > MAX_DEPTH, int(BEYOND_RANGE), int(SOLVED))))
         status[idx] = st
     return SolveOutput(yaw=yaw, center=center, cost=cost, status=status, num_points=npts, seconds=seconds,
                        converged=converged, covariance=covariance)

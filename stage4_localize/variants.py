@@ -7,7 +7,7 @@ variant states how many detections took its own box and how many kept the detect
 
 ``base``                 the base detector's rows.
 ``pnp``                  the PnP box (detector size) for every detection that has a PnP solution; only true
-                         failures (no correspondences, non-finite, behind the camera) keep the detector's
+                         failures (no correspondences, non-finite, behind the camera or beyond 200 m) keep the detector's
                          row. Score: predicted IoU x detector score (student with score head), else the
                          detector's.
 ``pnp_fusion``           ``pnp`` + scale fusion with the detector's direct depth (paper: 50/50).
@@ -143,7 +143,7 @@ def swap_variants(base: Base, pnp: Variant, fused: Variant, gt, true_iou_fused: 
 
 
 REASON_NAMES = {int(L.NO_MATCH): "no_match", int(L.FEW_POINTS): "few_points", int(L.NON_FINITE): "non_finite",
-                int(L.BEHIND_CAMERA): "behind_camera", int(L.Status.SOLVED) + 100: "not_selected",
+                int(L.BEHIND_CAMERA): "behind_camera", int(L.BEYOND_RANGE): "beyond_range", int(L.Status.SOLVED) + 100: "not_selected",
                 int(L.Status.SOLVED): "variant_keeps_detector"}
 
 

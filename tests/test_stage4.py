@@ -269,7 +269,7 @@ def test_result_files_columns_empty_frame_and_unsolved_keep_base(tmp_path):
     assert lines[1] == kitti.format_label_rows(dets.subset([1]), True).strip()
     counts = L.status_counts(np.array([L.SOLVED, L.FEW_POINTS, L.SOLVED, L.OTHER_CLASS, L.NON_FINITE]))
     assert counts == {"solved": 2, "unsolved": 2, "no_match": 0, "few_points": 1, "non_finite": 1,
-                      "behind_camera": 0}
+                      "behind_camera": 0, "beyond_range": 0}
 
 
 def test_solve_batched_flags_unsolvable(hand_frame):
@@ -282,9 +282,13 @@ def test_solve_batched_flags_unsolvable(hand_frame):
     xo = np.random.default_rng(1).uniform(-0.05, 0.05, (200, 3))
     xc = geo.obj_to_cam(xo, np.array([0.02, 0.01, 0.3]), 0.2) + b
     behind = L.Correspondences(xo, xc[:, :2] / xc[:, 2:], np.ones(200), np.zeros((200, 2)))
-    sol = _solve([good, few, L.Correspondences.empty(), behind], max_points=256)
+    # a 100x larger object 300 m away: the same image, solved exactly, but t_z > MAX_DEPTH -> beyond_range
+    xc_far = geo.obj_to_cam(xo * 1000.0, np.array([20.0, 10.0, 300.0]), 0.2) + b
+    far = L.Correspondences(xo * 1000.0, xc_far[:, :2] / xc_far[:, 2:], np.ones(200), np.zeros((200, 2)))
+    sol = _solve([good, few, L.Correspondences.empty(), behind, far], max_points=256)
     assert sol.status[0] == L.SOLVED and sol.status[1] == L.FEW_POINTS and sol.status[2] == L.FEW_POINTS
     assert sol.status[3] == L.BEHIND_CAMERA and abs(sol.center[3, 2] - 0.3) < 1e-3
+    assert sol.status[4] == L.BEYOND_RANGE and abs(sol.center[4, 2] - 300.0) < 1e-3
     assert sol.num_points[0] == 256                       # subsampled to max_points
     sol2 = _solve([good], max_points=256)
     np.testing.assert_allclose(sol2.center[0], sol.center[0], atol=1e-9)   # deterministic, order-independent
