@@ -21,6 +21,12 @@ def test_kitti_config_loads():
     assert cfg.dataset.kind == "kitti" and cfg.stage1.num_bases == 64 and cfg.stage3.backbone == "resnet50"
 
 
+def test_synthetic_long_config_loads():
+    cfg = load_config(REPO / "configs" / "synthetic_long.yaml")
+    assert cfg.synth.frames == 600 and cfg.stage3.epochs == 48 and cfg.stage3.bf16 == "auto"
+    assert Path(cfg.run.runs_dir) == REPO / "runs"
+
+
 def test_overrides_and_types(tmp_path):
     cfg = load_config(REPO / "pipeline.yaml", ["stage3.epochs=2", "stage1.levels=[4, 8]", "run.device=cpu"])
     assert cfg.stage3.epochs == 2 and cfg.stage1.levels == (4, 8) and cfg.run.device == "cpu"
