@@ -203,8 +203,13 @@ def collect_variants(eval_json: Any, stage4_metrics: dict | None = None, default
         for name, table in sv.items():
             ap = _ap40(table)
             if ap:
-                res[name] = {"ap40": ap, "counts": _legacy_counts(name, sm),
-                             "description": VARIANT_TITLES.get(name, name)}
+                own = table.get("counts") if isinstance(table, dict) else None
+                counts = (_legacy_counts(name, {"counts": {name: own}}) if isinstance(own, dict)
+                          else _legacy_counts(name, sm))
+                desc = table.get("description") if isinstance(table, dict) else None
+                oracle = " (oracle: uses ground truth)" if isinstance(table, dict) and table.get("oracle") else ""
+                res[name] = {"ap40": ap, "counts": counts,
+                             "description": (desc or VARIANT_TITLES.get(name, name)) + oracle}
         if res:
             out[split] = res
     return out
