@@ -33,6 +33,7 @@ import numpy as np
 
 from neurocs.config import PipelineConfig, to_plain
 from neurocs.atomic import atomic_write_text
+from neurocs.hw import cpu_model
 
 __all__ = ["write_report", "collect_variants", "headline", "limit_sentence", "config_differences",
            "environment", "matmul_gflops", "StageData", "VARIANT_TITLES"]
@@ -396,16 +397,6 @@ def matmul_gflops(seconds: float = 1.0, n: int = 1024) -> float:
             return 2.0 * n ** 3 * reps / el / 1e9
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _version(*dists: str) -> str | None:
     for d in dists:
         try:
@@ -418,7 +409,7 @@ def _version(*dists: str) -> str | None:
 def environment(devices=(), measure: bool = True) -> dict:
     """CPU model, cores, torch threads, a measured float32 matmul rate (~1 s), library versions, device(s)."""
     import torch
-    env = {"cpu_model": _cpu_model(), "logical_cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+    env = {"cpu_model": cpu_model(), "logical_cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
            "python": platform.python_version(), "platform": platform.platform(),
            "torch": torch.__version__, "numba": _version("numba"), "open3d": _version("open3d-cpu", "open3d"),
            "numpy": np.__version__, "tensorboard": _version("tensorboard"),
