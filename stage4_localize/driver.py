@@ -384,7 +384,7 @@ def _gt_labels(ds: KittiDataset) -> dict:
     return {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in ds.frame_ids}
 
 
-ANALYSED = ("base", "pnp", "pnp_fusion", "hybrid_iou", "base_pnp_yaw")
+ANALYSED = ("base", "pnp", "pnp_fusion", "hybrid_iou", "base_pnp_yaw", "oracle_pnp", "oracle_pnp_fusion")
 
 
 def error_analysis(ctx: StageContext, sd: SplitDetections, variants: dict, gt: A.GTMatch, g: Gathered,
