@@ -18,7 +18,8 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_pnp_seed", "stage3_eval_pnp_seed"]
+__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_pnp_seed", "stage3_eval_pnp_seed",
+           "stage4_solve_seed"]
 
 
 def _word(x) -> int:
@@ -59,3 +60,9 @@ def stage3_pnp_seed(seed: int, epoch: int, rank: int) -> int:
 def stage3_eval_pnp_seed(seed: int) -> int:
     """The torch seed of the stage-3 validation PnP (kept; see the module docstring)."""
     return int(seed) + 99
+
+
+def stage4_solve_seed(seed: int, name: str) -> int:
+    """The torch seed of stage 4's batched PnP proposals for one source of one split (``name`` e.g.
+    ``"val/student"``). Kept from before this module, like the stage-3 seeds (see the module docstring)."""
+    return int(seed) * 1_000_003 + sum((i + 1) * ord(c) for i, c in enumerate(name))

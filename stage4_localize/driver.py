@@ -41,6 +41,7 @@ from neurocs import geometry as geo
 from neurocs import kitti
 from neurocs import viz
 from neurocs.dataset import KittiDataset
+from neurocs.seeds import stage4_solve_seed
 from neurocs.stage import PipelineError, StageContext, StageSpec
 from stage4_localize import analysis as A
 from stage4_localize import localize as L
@@ -244,7 +245,7 @@ def _nocs_picture(frame, sec, classes, pred_win):
 # ------------------------------------------------------------------------------------------ solve
 
 def _seed(cfg, name: str) -> int:
-    return int(cfg.run.seed) * 1_000_003 + sum((i + 1) * ord(c) for i, c in enumerate(name))
+    return stage4_solve_seed(cfg.run.seed, name)
 
 
 def _solve(corrs, pre, sd: SplitDetections, sec, seed, device) -> L.SolveOutput:
