@@ -232,7 +232,8 @@ def summarize_nocs(R: np.ndarray, gt: GTMatch, det_index: np.ndarray) -> dict:
 
 # ------------------------------------------------------------------------------------------ pictures
 
-PALETTE = [(90, 90, 90), (30, 120, 230), (230, 90, 30), (40, 170, 60), (170, 60, 170), (200, 170, 20)]
+PALETTE = [(90, 90, 90), (30, 120, 230), (230, 90, 30), (40, 170, 60), (170, 60, 170), (200, 170, 20),
+           (20, 170, 190), (140, 80, 30)]
 
 
 def histogram_png(series: dict[str, np.ndarray], edges: np.ndarray, title: str, xlabel: str,
@@ -240,7 +241,8 @@ def histogram_png(series: dict[str, np.ndarray], edges: np.ndarray, title: str, 
     """Overlaid normalized histograms (step lines, one colour per series, legend with n and median) as an
     RGB image. Values outside the edges are clipped into the first / last bin."""
     W, H = size
-    ml, mr, mt, mb = 46, 12, 30, 40
+    ml, mr, mt, mb = 46, 12, 30 + 14 * ((len(series) + 1) // 2), 40     # legend above the axes, 2 columns
+    H = H + mt - 30
     img = np.full((H, W, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
     edges = np.asarray(edges, np.float64)
@@ -269,8 +271,8 @@ def histogram_png(series: dict[str, np.ndarray], edges: np.ndarray, title: str, 
             pts += [(X(edges[i]), Y(hh[i])), (X(edges[i + 1]), Y(hh[i]))]
         cv2.polylines(img, [np.asarray(pts, np.int32)], False, col, 2 if k else 1, cv2.LINE_AA)
         med = f"{np.median(v):.3g}" if len(v) else "-"
-        cv2.putText(img, f"{name} (n={len(v)}, median {med})", (x0 + w - 250, y0 + 14 + 14 * k), font, 0.36,
-                    col, 1, cv2.LINE_AA)
+        cv2.putText(img, f"{name} (n={len(v)}, median {med})", (x0 + (k % 2) * (w // 2), 32 + 14 * (k // 2)),
+                    font, 0.36, col, 1, cv2.LINE_AA)
     return img
 
 

@@ -135,6 +135,6 @@ def test_nocs_record_shrinkage_edges_and_reliability():
 
 def test_histogram_png_draws_each_series():
     img = A.histogram_png({"a": np.r_[np.zeros(10), 1.0], "b": np.full(5, 0.5)}, np.linspace(0, 1, 11), "t", "x")
-    assert img.shape == (300, 520, 3) and img.dtype == np.uint8
+    assert img.shape == (314, 520, 3) and img.dtype == np.uint8   # one legend row above the axes
     for col in A.PALETTE[:2]:
         assert (np.abs(img.astype(int) - col).sum(-1) == 0).any()
