@@ -31,6 +31,7 @@ stage3:
   crop_size: 64
   epochs: 24
   lr: 0.002
+  nocs_loss: l1             # measured over 3 seeds: PnP + fusion 9.92 +- 1.36 AP40 3D Mod vs 5.88 +- 1.62 with l2 (README)
   val_every: 8
   bf16: false               # bf16 trains 1.4-1.7x faster here (bench_stage3); the measured default run is float32
 
