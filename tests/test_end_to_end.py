@@ -51,7 +51,7 @@ def test_run_all_writes_every_artifact_and_the_report(tiny_run):
         for f in files:
             assert (a / f).exists(), f"{stage}: {f} missing"
     report = (tmp / "runs" / "tiny" / "report.md").read_text()
-    assert "Car AP40" in report and "base detector" in report and "oracle NOCS PnP" in report
+    assert "Car AP40" in report and "base detector" in report and "`oracle_pnp`" in report and "PnP box" in report
     assert "label quality" in report and "| stage |" in report
     assert "summary:" in out
 
