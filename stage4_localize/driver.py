@@ -179,24 +179,25 @@ class Gathered:
     nocs_records: dict              # detection index -> analysis.nocs_error_record (synthetic world, student)
 
 
-def _student_nocs_records(frame, det, idx, pred, windows, classes, fg_threshold) -> dict:
-    """Per matched detection of one frame: its NOCS record against the exact NOCS (analysis module)."""
-    ex, gt = frame.exact, frame.labels
-    rows = np.flatnonzero(np.isin(gt.type, classes))
-    match = L.match_greedy(det.bbox, gt.bbox[rows])
+def _student_nocs_records(frame, idx, pred, windows, gt: A.GTMatch, fg_threshold) -> dict:
+    """Per matched detection of one frame (idx: its flat detection indices): its NOCS record against the
+    exact NOCS (analysis module), on the split's GT match."""
+    ex, labels = frame.exact, frame.labels
     out = {}
     fg, nocs, ls = pred.fg_prob.numpy(), pred.nocs.numpy(), pred.log_sigma.numpy()
-    for r in np.flatnonzero(match >= 0):
-        g = int(rows[match[r]])
-        rec = A.nocs_error_record(nocs[r], fg[r], ls[r], windows[r], ex.nocs, ex.instance, g + 1, gt.dims[g],
+    for r in np.flatnonzero(gt.matched[idx]):
+        g = int(gt.row[idx[r]])
+        rec = A.nocs_error_record(nocs[r], fg[r], ls[r], windows[r], ex.nocs, ex.instance, g + 1, labels.dims[g],
                                   fg_threshold)
         if rec is not None:
             out[int(idx[r])] = rec
     return out
 
 
-def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections, split: str) -> Gathered:
-    """Correspondences of every detection of this rank's frames from each NOCS source (merged over ranks)."""
+def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections, split: str,
+           gt: A.GTMatch | None = None) -> Gathered:
+    """Correspondences of every detection of this rank's frames from each NOCS source (merged over ranks);
+    with the split's GT match ``gt`` on the synthetic world also the student's NOCS records."""
     sec, classes, student = ctx.section, setup["classes"], setup["student"]
     N = len(sd.frame_of)
     g = Gathered({"student": [], "student_no_tta": [], "oracle": []}, {}, {}, {}, {}, {})
@@ -224,8 +225,8 @@ def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections
                 g.corr[key].extend(L.subsample(x, sec.max_points)
                                    for x in student_correspondences(pred, win, det, K, sec.fg_threshold))
                 g.pre[key][idx] = np.where(other, OTHER_CLASS, 0)
-            if frame.exact is not None and sec.analysis:
-                g.nocs_records.update(_student_nocs_records(frame, det, idx, *g.preds[fid], classes, sec.fg_threshold))
+            if frame.exact is not None and gt is not None:
+                g.nocs_records.update(_student_nocs_records(frame, idx, *g.preds[fid], gt, sec.fg_threshold))
         if fid in pictures:
             g.nocs_pics[fid] = _nocs_picture(frame, sec, classes, g.preds.get(fid))
     if ctx.shard.distributed:       # every rank gets all correspondences, in frame order
@@ -363,26 +364,33 @@ def write_and_evaluate(ctx: StageContext, sd: SplitDetections, variants: dict, s
 
 # ------------------------------------------------------------------------------------------ analysis
 
+def open_split(ctx: StageContext, split: str, classes) -> tuple[KittiDataset, SplitDetections]:
+    """The split's dataset and its base-detector detections."""
+    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
+    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
+    return ds, read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
+
+
+def match_gt(ds: KittiDataset, sd: SplitDetections, classes) -> A.GTMatch:
+    """Every detection's GT box (greedy 2D IoU >= MATCH_IOU over the split's label files)."""
+    labels = {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in ds.frame_ids}
+    return A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
+                         labels, classes, L.MATCH_IOU)
+
+
 def detector_calibration(ctx: StageContext, split: str) -> dict | None:
     """The detector's mean 3D IoU of its true positives per depth bin on ``split`` (hybrid_iou's rule)."""
     classes = tuple(ctx.cfg.dataset.classes)
     try:
-        ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
+        ds, sd = open_split(ctx, split, classes)
     except Exception as e:       # noqa: BLE001 -- a missing calibration split disables the variant, loudly
         warnings.warn(f"stage4: hybrid_iou disabled: calibration split {split!r} cannot be read ({e})")
         return None
-    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
-    sd = read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
-    gt = A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
-                       _gt_labels(ds), classes, L.MATCH_IOU)
+    gt = match_gt(ds, sd, classes)
     e = A.box_errors(sd.base_center, sd.dims, sd.base_ry, gt)
     prof = A.detector_iou_profile(sd.depth[gt.matched], e["iou3d"][gt.matched])
     prof["split"] = split
     return prof
-
-
-def _gt_labels(ds: KittiDataset) -> dict:
-    return {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in ds.frame_ids}
 
 
 ANALYSED = ("base", "pnp", "pnp_fusion", "hybrid_iou", "base_pnp_yaw", "oracle_pnp", "oracle_pnp_fusion")
@@ -456,16 +464,12 @@ def localize_split(ctx: StageContext, setup: dict, split: str) -> tuple[dict, di
     Returns (metrics, eval JSON or None off rank 0, analysis or None)."""
     t0 = time.perf_counter()
     sec, classes = ctx.section, setup["classes"]
-    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
-    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
-    sd = read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
+    ds, sd = open_split(ctx, split, classes)
     setup["pictures"][split] = set(pick_pictures(sd, sec.pictures))
-    g = gather(ctx, setup, ds, sd, split)
+    gt = match_gt(ds, sd, classes) if sec.analysis and (ds.train_dir / "label_2").is_dir() else None
+    g = gather(ctx, setup, ds, sd, split, gt)
     gather_s = time.perf_counter() - t0
     sols = solve_sources(ctx, setup, g, sd, split)
-    has_labels = (ds.train_dir / "label_2").is_dir()
-    gt = A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
-                       _gt_labels(ds), classes, L.MATCH_IOU) if has_labels and sec.analysis else None
     variants = build_variants(ctx, setup, sd, sols, gt)
     m = {"detections": int(len(sd.frame_of)), "dropped_invalid": len(sd.dropped), "frames": len(sd.frame_ids),
          "missing_result_files": sd.missing_files, "gather_seconds": round(gather_s, 3)}
