@@ -75,6 +75,7 @@ RANGES: dict[str, tuple] = {
     **{f"stage3.{k}": _POS for k in ("lr", "enlarge", "pnp_huber_delta")},
     "stage3.crop_size": (lambda v: v >= 8, "must be >= 8"),
     "stage3.warmup_frac": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    "stage3.holdout_fraction": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
     "stage4.splits": _NONEMPTY, "stage4.fg_threshold": _FRACTION,
     **{f"stage4.{k}": _ATLEAST1 for k in ("max_points", "num_proposals", "points_per_proposal")},
     "stage4.num_iter": _NONNEG, "stage4.huber_delta": _POS, "stage4.pictures": _NONNEG,

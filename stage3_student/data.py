@@ -85,6 +85,23 @@ class LabelSet:
         keep = set(frames[order[:max(1, int(round(fraction * len(frames))))]].tolist())
         return self.subset(np.flatnonzero([f in keep for f in self.frame_id]))
 
+    def holdout(self, fraction: float, seed: int) -> tuple["LabelSet", list[str]]:
+        """(the instances of the frames kept for training, the sorted ids of the held-out frames): a seeded
+        random ``fraction`` of the frames (whole frames, at least one where fraction > 0, never all) that the
+        student never sees, so stage 4 can measure its errors on unseen images of the train split."""
+        if not 0.0 <= fraction < 1.0:
+            raise ValueError(f"stage3.holdout_fraction = {fraction}: must be in [0, 1)")
+        frames = np.unique(self.frame_id)
+        if fraction == 0.0:
+            return self, []
+        if len(frames) < 2:
+            raise ValueError(f"stage3.holdout_fraction = {fraction}: the train split has {len(frames)} frame(s) with "
+                             f"instances; holding any out leaves nothing to train on (set it to 0)")
+        n = min(max(1, int(round(fraction * len(frames)))), len(frames) - 1)
+        out = set(frames[seeds.rng(seed, "stage3", "holdout").permutation(len(frames))[:n]].tolist())
+        keep = self.subset(np.flatnonzero([f not in out for f in self.frame_id]))
+        return keep, sorted(str(f) for f in out)
+
     @staticmethod
     def load(path: str | Path) -> "LabelSet":
         """Read a complete label file (validated by neurocs.labels_h5.open_label_file)."""

@@ -3,6 +3,8 @@
 Artifact (ctx.work_dir, renamed to the artifact folder on return):
   model.pt        {"kwargs", "state_dict", "meta": {crop_size, enlarge, mask_context, backbone, ...}}
                   (:func:`stage3_student.model.load_student`)
+  holdout_frames.txt  the train-split frames held out of training (``holdout_fraction``; one id per line):
+                  stage 4 measures the student's PnP errors there to calibrate ``pnp_fusion_ivw``
   metrics.jsonl   one line per epoch: losses, throughput, data-wait fraction, validation metrics
   checkpoint.pt   resumable state (model, optimizer, epoch, metrics), written atomically after each
                   epoch; a killed run resumes from it (the epoch order, augmentation and PnP randomness
@@ -28,7 +30,7 @@ import torch
 from neurocs import collective as C
 from neurocs import geometry as geo
 from neurocs import seeds
-from neurocs.atomic import atomic_torch_save
+from neurocs.atomic import atomic_torch_save, atomic_write_text
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.labels_h5 import label_file_name
 from neurocs.stage import StageContext, StageSpec
@@ -325,7 +327,8 @@ def run(ctx: StageContext) -> dict:
         raise FileNotFoundError(f"{train_path}: stage 3 trains on dataset.train_split = {cfg.dataset.train_split!r}, "
                                 f"but the stage-2 artifact holds {have or 'no label files'} (stage2.splits "
                                 f"{list(cfg.stage2.splits)}: list 'train' there)")
-    labels = LabelSet.load(train_path).frame_fraction(sec.train_fraction, cfg.run.seed)
+    labels, holdout = LabelSet.load(train_path).holdout(sec.holdout_fraction, cfg.run.seed)
+    labels = labels.frame_fraction(sec.train_fraction, cfg.run.seed)
     ds_train = KittiDataset(ctx.data.root, cfg.dataset.train_split, cfg.dataset, load_lidar=False, load_depth=False)
     images = ImageCache(ds_train.train_dir / cfg.dataset.image_dir, labels.frame_id, progress=ctx.progress)
     val_sets = {}
@@ -345,20 +348,25 @@ def run(ctx: StageContext) -> dict:
         return {"rank": shard.index, "train_seconds": round(res.seconds, 2)}
     meta = {"crop_size": sec.crop_size, "enlarge": sec.enlarge, "mask_context": sec.mask_context,
             "backbone": sec.backbone, "train_instances": len(labels), "epochs": sec.epochs,
-            "labels_file": train_path.name, "key": ctx.key, **res.model.meta}
+            "labels_file": train_path.name, "key": ctx.key, "holdout_frames": len(holdout), **res.model.meta}
     res.model.meta = meta
+    # the held-out train frames (never trained on): stage 4 measures the student's PnP errors there
+    atomic_write_text(Path(ctx.work_dir) / HOLDOUT_FILE, "".join(f"{f}\n" for f in holdout))
     atomic_torch_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
     (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
     panels = write_student_panels(res.model, val_sets, sec, ctx.device, Path(ctx.work_dir))   # student vs labels
     board.image_files("student", panels, sec.epochs)
     board.close()
     last = res.history[-1] if res.history else {}
-    out = {"train_instances": len(labels), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
+    out = {"train_instances": len(labels), "holdout_frames": len(holdout), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
            "resumed_from_epoch": res.resumed_from}
     if shard.distributed:
         out["processes"] = shard.count
     out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in last.items() if k != "epoch"})
     return out
+
+
+HOLDOUT_FILE = "holdout_frames.txt"
 
 
 STAGE = StageSpec(name="stage3_student", number=3, section="stage3", inputs=lambda cfg: ("stage2_labels",), run=run,

@@ -142,6 +142,72 @@ def expected_detector_iou(profile: dict, depth: np.ndarray) -> np.ndarray:
     return np.asarray(profile["mean_iou"], np.float64)[k]
 
 
+# ------------------------------------------------------- pnp_fusion_ivw: calibrated error variances
+
+FUSION_PARAMS = ("depth_rel", "angle_x", "angle_y", "yaw")   # what pnp_fusion_ivw fuses, one variance each
+CHI2_1_MEDIAN = 0.454936423119572                          # median of a chi-square with 1 degree of freedom
+MIN_BIN = 10                                                # fewer calibration errors in a bin: the pooled value
+
+
+def viewing_angles(center: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[N, 2] tangents of camera 2's viewing ray to the box centres, ((x + b_x) / (z + b_z), (y + b_y) / (z + b_z))."""
+    c = np.asarray(center, np.float64) + np.asarray(b, np.float64)
+    return c[:, :2] / c[:, 2:3]
+
+
+def fusion_errors(center: np.ndarray, yaw: np.ndarray, b: np.ndarray, gt: GTMatch) -> dict[str, np.ndarray]:
+    """Signed per-detection errors of the parameters that pnp_fusion_ivw fuses (NaN where unmatched):
+    ``depth_rel`` (z - z_gt) / z_gt, ``angle_x`` / ``angle_y`` the viewing-ray tangents minus the GT's,
+    ``yaw`` wrap(yaw - yaw_gt) in radians."""
+    N = len(yaw)
+    out = {k: np.full(N, np.nan) for k in FUSION_PARAMS}
+    m = gt.matched & np.isfinite(center).all(1) & np.isfinite(yaw)
+    if not m.any():
+        return out
+    out["depth_rel"][m] = (center[m, 2] - gt.center[m, 2]) / gt.center[m, 2]
+    d = viewing_angles(center[m], b[m]) - viewing_angles(gt.center[m], b[m])
+    out["angle_x"][m], out["angle_y"][m] = d[:, 0], d[:, 1]
+    out["yaw"][m] = geo.wrap_angle(yaw[m] - gt.yaw[m])
+    return out
+
+
+def robust_mean_square(e: np.ndarray) -> float:
+    """median(e^2) / median(chi2_1): the mean square of a Gaussian error (bias included), robust to the
+    outliers (flips, wrong instances) a plain mean square would be dominated by. NaN if e is empty."""
+    e = np.asarray(e, np.float64)
+    e = e[np.isfinite(e)]
+    return float(np.median(e ** 2) / CHI2_1_MEDIAN) if len(e) else float("nan")
+
+
+def error_variance_profile(depth: np.ndarray, errors: dict[str, np.ndarray], bins=DEPTH_BINS,
+                           min_n: int = MIN_BIN) -> dict:
+    """Per fused parameter and depth bin (``depth``: the *detector's* depth of each calibration detection, the
+    quantity known at test time) the robust mean square of the errors; a bin with fewer than ``min_n``
+    errors takes the pooled value. {"edges", "n": [...], "variance": {param: [...]}, "pooled": {param: v}}."""
+    depth = np.asarray(depth, np.float64)
+    out = {"edges": [float(x) for x in bins], "n": [], "variance": {}, "pooled": {}}
+    for p in FUSION_PARAMS:
+        e = np.asarray(errors[p], np.float64)
+        ok = np.isfinite(e) & np.isfinite(depth)
+        pooled = robust_mean_square(e[ok])
+        out["pooled"][p] = pooled
+        vals, ns = [], []
+        for lo, hi in zip(bins[:-1], bins[1:]):
+            s = ok & (depth >= lo) & (depth < hi)
+            ns.append(int(s.sum()))
+            vals.append(robust_mean_square(e[s]) if s.sum() >= min_n else pooled)
+        out["variance"][p] = vals
+        out["n"] = ns
+    return out
+
+
+def variance_at(profile: dict, depth: np.ndarray) -> dict[str, np.ndarray]:
+    """Each fused parameter's calibrated variance at the detector's depth (a step function of the bins)."""
+    edges = np.asarray(profile["edges"], np.float64)
+    k = np.clip(np.searchsorted(edges, np.asarray(depth, np.float64), side="right") - 1, 0, len(edges) - 2)
+    return {p: np.asarray(profile["variance"][p], np.float64)[k] for p in FUSION_PARAMS}
+
+
 # ------------------------------------------------------------------------------- the student's NOCS
 
 def nocs_error_record(nocs_pred: np.ndarray, fg_prob: np.ndarray, log_sigma: np.ndarray, window,

@@ -7,12 +7,17 @@ solves all detections of the split in big batches, and writes side-by-side varia
 (:mod:`stage4_localize.variants` defines each), each evaluated and each with its counts of detections that
 took the PnP box and that kept the detector's, and why:
 
-    variants/<name>/<split>/data/         base, pnp, pnp_fusion, hybrid_iou, base_pnp_yaw, pnp_fusion_no_tta,
-                                          pnp_fusion_no_score, oracle_pnp[_fusion], swap_* (oracle swaps)
+    variants/<name>/<split>/data/         base, pnp, pnp_fusion, pnp_fusion_ivw, base_student_score, hybrid_iou,
+                                          base_rescored, base_pnp_yaw, pnp_fusion_no_tta, pnp_fusion_no_score,
+                                          oracle_pnp[_fusion], swap_* (oracle swaps)
     results/<split>/data/NNNNNN.txt       the primary variant (stage4.primary; default pnp_fusion)
     eval.json                             {split: {variant: AP tables + "counts" + "description" + "oracle"}}
     eval_table.txt, pr_<split>.png, pictures/<split>_<fid>.png
     analysis.json, analysis/*.png         error analysis (stage4_localize.analysis)
+
+Calibration (before the splits): the detector's errors on ``stage4.hybrid_calibration_split`` (its expected
+IoU by depth for hybrid_iou, its error variances for pnp_fusion_ivw) and the student's PnP errors on the
+train frames stage 3 held out of training (``holdout_frames.txt`` of its artifact): never the evaluated split.
 
 A PnP variant takes the PnP box for every detection with a solution; only true failures (too few
 correspondences, non-finite, behind the camera; oracle: no matching GT) keep the detector's row.
@@ -195,7 +200,7 @@ def _student_nocs_records(frame, idx, pred, windows, gt: A.GTMatch, fg_threshold
 
 
 def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections, split: str,
-           gt: A.GTMatch | None = None) -> Gathered:
+           gt: A.GTMatch | None = None, no_tta: bool = True) -> Gathered:
     """Correspondences of every detection of this rank's frames from each NOCS source (merged over ranks);
     with the split's GT match ``gt`` on the synthetic world also the student's NOCS records."""
     sec, classes, student = ctx.section, setup["classes"], setup["student"]
@@ -218,7 +223,7 @@ def gather(ctx: StageContext, setup: dict, ds: KittiDataset, sd: SplitDetections
             g.pre["oracle"][idx] = np.where(other, OTHER_CLASS, p)
         if student is not None and len(det):
             for key, tta, store in (("student", sec.tta_flip, g.preds), ("student_no_tta", False, g.preds_no_tta)):
-                if key == "student_no_tta" and not sec.tta_flip:
+                if key == "student_no_tta" and not (sec.tta_flip and no_tta):
                     continue
                 pred, win = student_predict(student, frame.image, det.bbox, tta, ctx.device)
                 store[fid] = (pred, win)
@@ -313,6 +318,13 @@ def build_variants(ctx: StageContext, setup: dict, sd: SplitDetections, sols: di
         fused = out["pnp_fusion"]
         out["pnp_fusion_no_score"] = V._take(base, fused.own, fused.center, fused.dims, fused.yaw, sd.score, fused.why,
                                              "pnp_fusion scored by the detector score only")
+        if setup.get("pnp_calibration") is not None:
+            cal = setup["calibration"]
+            out["pnp_fusion_ivw"] = V.ivw_fusion_variant(
+                base, out["pnp"], A.variance_at(cal["fusion_profile"], sd.depth),
+                A.variance_at(setup["pnp_calibration"], sd.depth),
+                f"{setup['pnp_calibration']['split']} (PnP) and {cal['split']} (detector)")
+            out["base_student_score"] = V.base_student_score_variant(base, out["pnp"])
         if iou is not None and setup["calibration"] is not None:
             exp_iou = A.expected_detector_iou(setup["calibration"], sd.depth)
             out["hybrid_iou"] = V.hybrid_variant(base, fused, iou, exp_iou, setup["calibration"]["split"])
@@ -357,7 +369,7 @@ def write_and_evaluate(ctx: StageContext, sd: SplitDetections, variants: dict, s
             write_variant(rows, work / "results" / split / "data")
         results[name] = evaluate_dirs(label_dir, vdir, frame_ids=sd.frame_ids, protocol=ctx.section.eval_protocol)
         out[name] = {**results[name].to_json(), "counts": V.counts(v, sd.in_class), "description": v.description,
-                     "oracle": v.oracle}
+                     "oracle": v.oracle, **({"fusion": v.extra["summary"]} if "summary" in v.extra else {})}
     plot_pr_curves(results[primary], work / f"pr_{split}.png")
     return out
 
@@ -390,10 +402,41 @@ def detector_calibration(ctx: StageContext, split: str) -> dict | None:
     e = A.box_errors(sd.base_center, sd.dims, sd.base_ry, gt)
     prof = A.detector_iou_profile(sd.depth[gt.matched], e["iou3d"][gt.matched])
     prof["split"] = split
+    prof["fusion_profile"] = A.error_variance_profile(sd.depth, A.fusion_errors(sd.base_center, sd.base_ry, sd.b, gt))
     return prof
 
 
-ANALYSED = ("base", "pnp", "pnp_fusion", "hybrid_iou", "base_pnp_yaw", "oracle_pnp", "oracle_pnp_fusion")
+def pnp_calibration(ctx: StageContext, setup: dict) -> dict | None:
+    """The student's PnP errors on the train frames stage 3 held out of training (its ``holdout_frames.txt``):
+    the variance profile pnp_fusion_ivw weighs the PnP with. None (variant off, with a warning) without them."""
+    from stage3_student.driver import HOLDOUT_FILE
+    path = Path(ctx.inputs["stage3_student"]) / HOLDOUT_FILE
+    ids = [x.strip() for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+    if not ids:
+        warnings.warn(f"stage4: pnp_fusion_ivw disabled: {path} lists no held-out frames (stage3.holdout_fraction = 0 "
+                      f"or a student from before it)")
+        return None
+    sec, classes, split = ctx.section, setup["classes"], ctx.cfg.dataset.train_split
+    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
+    unknown = sorted(set(ids) - set(ds.frame_ids))
+    if unknown:
+        raise PipelineError(f"{path}: held-out frames {unknown[:5]} are not in the {split} split")
+    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ids}
+    sd = read_detections(ctx.data.detections / split, ids, classes, calibs)
+    gt = match_gt(ds, sd, classes)
+    g = gather(ctx, {**setup, "want_oracle": False, "pictures": {"holdout": set()}}, ds, sd, "holdout", None,
+               no_tta=False)
+    sol = _solve_on_main(g.corr["student"], g.pre["student"], sd, sec, _seed(ctx.cfg, "holdout/student"), ctx.device,
+                         ctx.shard)
+    ok = sol.status == L.SOLVED
+    err = A.fusion_errors(np.where(ok[:, None], sol.center, np.nan), sol.yaw, sd.b, gt)
+    prof = A.error_variance_profile(sd.depth, err)
+    prof.update({"split": f"{split} frames held out of stage 3 ({len(ids)})", "frames": len(ids),
+                 "matched_solved": int((ok & gt.matched).sum())})
+    return prof
+
+
+ANALYSED = ("base", "pnp", "pnp_fusion", "pnp_fusion_ivw", "hybrid_iou", "base_pnp_yaw", "oracle_pnp", "oracle_pnp_fusion")
 
 
 def error_analysis(ctx: StageContext, sd: SplitDetections, variants: dict, gt: A.GTMatch, g: Gathered,
@@ -449,13 +492,15 @@ def _setup(ctx: StageContext) -> dict:
                             "several nodes with --nnodes / --print-command")
     setup = {"classes": tuple(cfg.dataset.classes), "student": None, "jacobian_map": None,
              "want_oracle": ctx.data.synthetic and (sec.nocs_source == "oracle" or sec.oracle_reference),
-             "pictures": {}, "calibration": None}
+             "pictures": {}, "calibration": None, "pnp_calibration": None}
     if sec.nocs_source == "student":
         from stage3_student.model import jacobian_map, load_student
         setup["student"] = load_student(ctx.inputs["stage3_student"] / "model.pt", ctx.device).eval()
         setup["jacobian_map"] = jacobian_map
-        if sec.use_score_head and sec.hybrid_calibration_split:
+        if sec.hybrid_calibration_split:
             setup["calibration"] = detector_calibration(ctx, sec.hybrid_calibration_split)
+        if setup["calibration"] is not None:
+            setup["pnp_calibration"] = pnp_calibration(ctx, setup)
     return setup
 
 
@@ -508,6 +553,8 @@ def run(ctx: StageContext) -> dict:
     metrics = {"primary": sec.primary or ("pnp_fusion" if sec.fusion else "pnp"), "nocs_source": sec.nocs_source}
     if setup["calibration"] is not None:
         metrics["hybrid_calibration"] = setup["calibration"]
+    if setup["pnp_calibration"] is not None:
+        metrics["pnp_calibration"] = setup["pnp_calibration"]
     all_eval, analysis, tables = {}, {}, []
     for split in sec.splits:
         m, ev, an = localize_split(ctx, setup, split)

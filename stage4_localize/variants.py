@@ -15,6 +15,12 @@ variant states how many detections took its own box and how many kept the detect
                          IoU exceeds the detector's expected IoU at its depth (measured on a calibration
                          split of the detector's own results), the detector's box elsewhere; every row
                          scored by its expected IoU x detector score.
+``pnp_fusion_ivw``       every parameter (depth, viewing ray, yaw) of the pnp box fused with the detector's
+                         by inverse variances calibrated on held-out data (the student's PnP on the train
+                         frames stage 3 held out, the detector on its calibration split); a 3-sigma gate
+                         keeps the detector's value where the two disagree. Score: as ``pnp``.
+``base_student_score``   the detector's boxes with ``pnp``'s score: the student's score alone (what
+                         ``pnp_fusion_ivw`` gains over it is the PnP's contribution to the boxes).
 ``base_rescored``        the detector's boxes scored by their expected IoU x detector score: the hybrid's
                          rescoring alone, without any PnP box (what ``hybrid_iou`` gains over it is the
                          PnP's contribution).
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from neurocs import geometry as geo
 from stage4_localize import localize as L
 
 
@@ -85,6 +92,53 @@ def fusion_variant(base: Base, v: Variant, description: str) -> Variant:
     out = _take(base, v.own, c, d, v.yaw, v.score, v.why, description, v.oracle)
     out.extra["k"] = np.where(v.own, k, np.nan)
     return out
+
+
+GATE_SIGMA = 3.0   # pnp_fusion_ivw: a parameter whose PnP and detector values differ by more than this many
+                   # combined standard deviations keeps the detector's value (a chi-square gate, counted)
+
+
+def ivw_fusion_variant(base: Base, pnp: Variant, var_det: dict, var_pnp: dict, calibration: str,
+                       gate: float = GATE_SIGMA) -> Variant:
+    """``pnp_fusion_ivw``: per detection with a PnP box, each of depth, the two viewing-ray tangents and yaw
+    is the inverse-variance weighted mean of the PnP's and the detector's value, ``w_pnp = v_det / (v_det +
+    v_pnp)``, with variances calibrated on held-out data (``var_*``: analysis.variance_at, [N] per parameter;
+    depth as relative error). Where the two differ by more than ``gate`` combined standard deviations (e.g.
+    a flipped yaw) the parameter keeps the detector's value. Size: the detector's. Score: the PnP variant's."""
+    from stage4_localize.analysis import FUSION_PARAMS, viewing_angles
+    own = pnp.own
+    zd, zp = base.center[:, 2], np.where(own, pnp.center[:, 2], base.center[:, 2])
+    ad, ap = viewing_angles(base.center, base.b), viewing_angles(np.where(own[:, None], pnp.center, base.center), base.b)
+    dyaw = np.where(own, geo.wrap_angle(pnp.yaw - base.yaw), 0.0)
+    diff = {"depth_rel": (zp - zd) / zd, "angle_x": ap[:, 0] - ad[:, 0], "angle_y": ap[:, 1] - ad[:, 1], "yaw": dyaw}
+    w, gated = {}, {}
+    for p in FUSION_PARAMS:
+        vd, vp = np.asarray(var_det[p], np.float64), np.asarray(var_pnp[p], np.float64)
+        wp = vd / (vd + vp)
+        far = np.abs(diff[p]) > gate * np.sqrt(vd + vp)
+        w[p] = np.where(own & ~far & np.isfinite(wp), wp, 0.0)
+        gated[p] = int((own & base.in_class & far).sum())
+    z = zd * (1.0 + w["depth_rel"] * diff["depth_rel"])
+    tx = ad[:, 0] + w["angle_x"] * diff["angle_x"]
+    ty = ad[:, 1] + w["angle_y"] * diff["angle_y"]
+    zc = z + base.b[:, 2]
+    center = np.stack([tx * zc - base.b[:, 0], ty * zc - base.b[:, 1], z], -1)
+    yaw = geo.wrap_angle(base.yaw + w["yaw"] * dyaw)
+    sel = own & base.in_class
+    summary = {"mean_pnp_weight": {p: round(float(w[p][sel].mean()), 4) if sel.any() else None for p in FUSION_PARAMS},
+               "gated": gated, "gate_sigma": gate, "calibration": calibration}
+    return _take(base, own, center, base.dims, yaw, pnp.score, pnp.why,
+                 f"pnp and the detector's box fused per parameter (depth, viewing ray, yaw) by inverse variances "
+                 f"calibrated on {calibration}; {gate:g}-sigma gate", summary=summary)
+
+
+def base_student_score_variant(base: Base, pnp: Variant) -> Variant:
+    """The detector's boxes with the score of the PnP variant (the student's predicted IoU x detector score
+    where solved): what the student's score alone is worth, without any PnP box."""
+    v = base_variant(base)
+    v.score = np.asarray(pnp.score, np.float64).copy()
+    v.description = "the detector's boxes scored like pnp (student's predicted IoU x detector score): the score alone"
+    return v
 
 
 def hybrid_variant(base: Base, fused: Variant, pred_iou: np.ndarray, expected_iou: np.ndarray,

@@ -430,3 +430,21 @@ def test_train_split_trainval_stage3_reads_the_labels_stage2_wrote(tmp_path):
     (lab / "labels_trainval.h5").rename(lab / "labels_train.h5")
     with pytest.raises(FileNotFoundError, match=r"labels_trainval.h5: stage 3 trains on .*labels_train.h5"):
         STAGE.run(dataclasses.replace(ctx, work_dir=tmp_path / "s3b"))
+
+
+def test_holdout_frames_are_whole_seeded_and_disjoint():
+    from stage3_student.data import LabelSet
+    n = 40
+    frame = np.array([f"{i // 4:06d}" for i in range(n)])               # 10 frames x 4 instances
+    ls = LabelSet(path=None, frame_id=frame, row=np.arange(n) % 4, window=np.zeros((n, 4)), box=np.zeros((n, 7)),
+                  bbox=np.zeros((n, 4)), P2=np.zeros((n, 3, 4)), nocs=np.zeros((n, 2, 2, 3), np.float16),
+                  mask=np.zeros((n, 2, 2), np.uint8))
+    keep, out = ls.holdout(0.2, seed=3)
+    assert len(out) == 2 and out == sorted(out)
+    assert not set(out) & set(keep.frame_id.tolist()) and len(keep) == n - 8      # whole frames
+    assert ls.holdout(0.2, seed=3)[1] == out                                      # seeded
+    assert len({tuple(ls.holdout(0.2, seed=s)[1]) for s in range(10)}) > 3       # and the seed matters
+    same, none = ls.holdout(0.0, seed=3)
+    assert same is ls and none == []
+    with pytest.raises(ValueError, match="holdout_fraction"):
+        ls.holdout(1.0, seed=3)

@@ -437,6 +437,8 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
     art = tmp_path / "student"
     art.mkdir()
     torch.save(Student(backbone="resnet18", crop_size=32, bf16=False).checkpoint(), art / "model.pt")
+    held = kitti.read_split(tiny_world / "ImageSets" / "train.txt")[:1]      # "held out of training"
+    (art / "holdout_frames.txt").write_text("".join(f"{f}\n" for f in held))
     cfg = load_config(None, ["run.device=cpu", "run.progress=false", "stage4.pictures=1", "stage4.fg_threshold=0.3",
                              "dataset.max_frames=2"])
     assert D.STAGE.inputs(cfg) == ("stage3_student",)
@@ -449,7 +451,13 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
     ev = json.loads((work / "eval.json").read_text())["val"]
     assert set(ev) == {"base", "pnp", "pnp_fusion", "oracle_pnp", "oracle_pnp_fusion", "pnp_fusion_no_tta",
                        "pnp_fusion_no_score", "hybrid_iou", "base_rescored", "base_pnp_yaw", "swap_true_depth", "swap_true_yaw",
-                       "swap_true_score", "swap_base_true_depth"}
+                       "swap_true_score", "swap_base_true_depth", "pnp_fusion_ivw", "base_student_score"}
+    # pnp_fusion_ivw: calibrated on the held-out train frame (PnP) and the train split (detector), same counts
+    # as pnp, its weights and gate counts recorded beside its AP
+    cal = m["pnp_calibration"]
+    assert cal["frames"] == 1 and set(cal["variance"]) == {"depth_rel", "angle_x", "angle_y", "yaw"}
+    assert ev["pnp_fusion_ivw"]["counts"] == ev["pnp"]["counts"]
+    assert set(ev["pnp_fusion_ivw"]["fusion"]["mean_pnp_weight"]) == set(cal["variance"])
     s = m["val"]["solve"]
     c = ev["pnp"]["counts"]
     assert (c["pnp"], c["detector"]) == (s["solved"], s["unsolved"])

@@ -138,3 +138,67 @@ def test_histogram_png_draws_each_series():
     assert img.shape == (314, 520, 3) and img.dtype == np.uint8   # one legend row above the axes
     for col in A.PALETTE[:2]:
         assert (np.abs(img.astype(int) - col).sum(-1) == 0).any()
+
+
+# ------------------------------------------------------------------ pnp_fusion_ivw and its calibration
+
+def test_robust_mean_square_and_variance_profile():
+    # hand case: e^2 = [1, 1, 1, 1, 1e4] -> median 1 -> 1 / median(chi2_1); the outlier does not count
+    assert A.robust_mean_square([1.0, -1.0, 1.0, -1.0, 100.0]) == pytest.approx(1.0 / A.CHI2_1_MEDIAN)
+    assert np.isnan(A.robust_mean_square([np.nan]))
+    # a Gaussian sample with a bias: the mean square (sigma^2 + bias^2), robustly
+    rng = np.random.default_rng(0)
+    e = 0.03 * rng.standard_normal(20000) + 0.01
+    assert A.robust_mean_square(e) == pytest.approx(0.03 ** 2 + 0.01 ** 2, rel=0.05)
+    depth = np.r_[np.full(12, 5.0), np.full(12, 30.0), np.full(3, 50.0)]
+    err = np.r_[np.full(12, 0.01), np.full(12, 0.05), np.full(3, 0.2)]
+    errors = {p: err for p in A.FUSION_PARAMS}
+    prof = A.error_variance_profile(depth, errors)
+    pooled = A.robust_mean_square(err)
+    assert prof["n"] == [12, 12, 3]
+    np.testing.assert_allclose(prof["variance"]["yaw"], [0.01 ** 2 / A.CHI2_1_MEDIAN, 0.05 ** 2 / A.CHI2_1_MEDIAN,
+                                                         pooled])                     # 3 < MIN_BIN: pooled
+    v = A.variance_at(prof, [1.0, 25.0, 80.0])
+    np.testing.assert_allclose(v["depth_rel"], prof["variance"]["depth_rel"])
+
+
+def test_fusion_errors_hand_case():
+    gt = _gt([[1.0, 1.0, 10.0], [0.0, 1.0, 20.0]], [0.1, 3.0], matched=[True, False])
+    center = np.array([[1.0, 1.0, 11.0], [0.0, 1.0, 20.0]])
+    e = A.fusion_errors(center, np.array([0.1 - 0.2, 3.0]), np.tile(B, (2, 1)), gt)
+    assert e["depth_rel"][0] == pytest.approx(0.1) and e["yaw"][0] == pytest.approx(-0.2)
+    c = center[0] + B
+    g = gt.center[0] + B
+    assert e["angle_x"][0] == pytest.approx(c[0] / c[2] - g[0] / g[2])
+    assert e["angle_y"][0] == pytest.approx(c[1] / c[2] - g[1] / g[2])
+    assert all(np.isnan(e[k][1]) for k in e)
+
+
+def _var(n, v):
+    return {p: np.full(n, v) for p in A.FUSION_PARAMS}
+
+
+def test_ivw_fusion_weights_gate_and_limits():
+    base = _base(3)
+    # PnP: row 0 a little farther and turned, row 1 unsolved, row 2 flipped yaw
+    sol = _sol([[0.2, 1.1, 10.4], [np.nan] * 3, [-3.0, 1.0, 30.3]], [0.04, np.nan, np.pi], [L.SOLVED, L.FEW_POINTS, L.SOLVED])
+    pnp = V.pnp_variant(base, sol, np.array([0.5, 0.8, 0.4]), "")
+    # equal variances: the midpoint of each parameter (depth: relative midpoint)
+    eq = V.ivw_fusion_variant(base, pnp, _var(3, 0.01), _var(3, 0.01), "test")
+    assert eq.center[0, 2] == pytest.approx(10.2) and eq.yaw[0] == pytest.approx(0.02)
+    ad, ap = A.viewing_angles(base.center[:1], B[None]), A.viewing_angles(sol.center[:1], B[None])
+    np.testing.assert_allclose(A.viewing_angles(eq.center[:1], B[None]), (ad + ap) / 2, atol=1e-12)
+    # the flipped yaw (pi away, > 3 combined sigma = 0.42 rad) keeps the detector's yaw, and is counted
+    assert eq.yaw[2] == pytest.approx(0.0) and eq.extra["summary"]["gated"]["yaw"] == 1
+    # row 1 (no PnP): the detector's row; scores are the pnp variant's
+    np.testing.assert_allclose(eq.center[1], base.center[1]) and np.testing.assert_allclose(eq.score, pnp.score)
+    assert V.counts(eq, base.in_class) == V.counts(pnp, base.in_class)
+    # a near-exact PnP (tiny variance) returns the PnP box; a useless one (huge variance) the detector's
+    sharp = V.ivw_fusion_variant(base, pnp, _var(3, 1.0), _var(3, 1e-12), "test", gate=np.inf)
+    np.testing.assert_allclose(sharp.center[[0, 2]], sol.center[[0, 2]], atol=1e-9)
+    np.testing.assert_allclose(sharp.yaw[0], 0.04, atol=1e-9)
+    blunt = V.ivw_fusion_variant(base, pnp, _var(3, 1e-12), _var(3, 1.0), "test")
+    np.testing.assert_allclose(blunt.center, base.center, atol=1e-9) and np.testing.assert_allclose(blunt.yaw, base.yaw)
+    assert blunt.extra["summary"]["mean_pnp_weight"]["depth_rel"] == pytest.approx(0.0, abs=1e-9)
+    s = V.base_student_score_variant(base, pnp)
+    assert not s.own.any() and np.allclose(s.center, base.center) and np.allclose(s.score, pnp.score)

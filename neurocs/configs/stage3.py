@@ -10,6 +10,7 @@ class Stage3Config:
     backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet18"  # ResNet backbone (paper: resnet50)
     pretrained: str = field(default="", metadata={"path": True})  # local ImageNet weights (.pth) for the backbone; "" = random init; never downloaded
     crop_size: int = 64  # object crops are resized to crop_size x crop_size
+    holdout_fraction: float = 0.15  # seeded whole frames of the train split kept out of training: stage 4 calibrates the student's PnP errors on them (pnp_fusion_ivw); 0 = none
     train_fraction: float = 1.0  # train on the instances of this seeded fraction of the train frames (learning curves)
     epochs: int = 24  # training epochs over the train split instances
     batch_size: int = 32  # crops per step

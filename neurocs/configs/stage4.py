@@ -22,5 +22,5 @@ class Stage4Config:
     eval_protocol: Literal["python", "devkit"] = "python"  # evaluator semantics
     pictures: int = 4  # frames drawn with boxes and bird's-eye views
     primary: str = ""  # the variant published as results/ ("" = pnp_fusion if fusion else pnp; any variant name, e.g. hybrid_iou)
-    hybrid_calibration_split: str = "train"  # split whose detector results calibrate hybrid_iou (the detector's expected IoU by depth); "" = no hybrid
+    hybrid_calibration_split: str = "train"  # split whose detector results calibrate hybrid_iou (the detector's expected IoU by depth) and pnp_fusion_ivw (the detector's error variances); "" = neither
     analysis: bool = True  # error analysis (analysis.json, analysis/*.png) and oracle swaps (swap_*) where GT labels exist
