@@ -29,13 +29,15 @@ stage2:
 stage3:
   backbone: resnet18        # paper: resnet50 (configs/kitti.yaml)
   crop_size: 64
-  epochs: 24
+  epochs: 48                # 24 -> 48: student 21.0 -> 15.9 cm, pnp_fusion_ivw 21.15 -> 22.18 (seed 0, README)
   lr: 0.002
   nocs_loss: l1             # measured over 3 seeds: PnP + fusion 9.92 +- 1.36 AP40 3D Mod vs 5.88 +- 1.62 with l2 (README)
+  holdout_fraction: 0.15    # train frames kept out of training: stage 4 calibrates pnp_fusion_ivw on them
   val_every: 8
-  bf16: false               # bf16 trains 1.4-1.7x faster here (bench_stage3); the measured default run is float32
+  bf16: auto                # bf16 only where the CPU (or GPU) has native bf16: 1.25x here at the same error (README)
 
 stage4:
   nocs_source: student
   fusion: true
+  primary: pnp_fusion_ivw   # the published results/; pnp, pnp_fusion (the paper's 50/50) and the rest beside it
   splits: [val]

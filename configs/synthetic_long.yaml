@@ -34,12 +34,14 @@ stage2:
 stage3:
   backbone: resnet18
   crop_size: 64
-  epochs: 48                # ~2,600 steps (the default: 432); the default's val error still fell at its end
+  epochs: 64                # ~3,000 steps on the 85 % of the train frames not held out (the default: 48 epochs, 720)
   lr: 0.002
+  nocs_loss: l1
   val_every: 8
   bf16: auto
 
 stage4:
   nocs_source: student
   fusion: true
+  primary: pnp_fusion_ivw   # as pipeline.yaml; pnp and pnp_fusion (the paper's) are written and tabled beside it
   splits: [val]

@@ -120,6 +120,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
             "hybrid_iou": _ap(ev, split, "hybrid_iou"), "pnp_counts": _counts(ev, split, row.variant),
             "hybrid_counts": _counts(ev, split, "hybrid_iou"),
+            "pnp_fusion_ivw": _ap(ev, split, "pnp_fusion_ivw"), "base_student_score": _ap(ev, split, "base_student_score"),
             **_label_and_student_quality(recs, cfg.dataset.train_split),
             "seconds": round(time.time() - t0, 1), "stage4_key": s4.key,
         }
@@ -177,9 +178,10 @@ def verdicts(results: dict) -> dict[str, str]:
 def format_markdown(results: dict) -> str:
     v = verdicts(results)
     lines = ["| row | setting | labels: median cm (mask labelled) | student: median cm | "
-             "AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | PnP box / detector box | "
-             "hybrid_iou (PnP box / detector box) | paper's direction here |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "AP40 3D Mod, PnP only | AP40 3D Mod, PnP + fusion | pnp_fusion_ivw | student score alone "
+             "(base_student_score) | PnP box / detector box | hybrid_iou (PnP box / detector box) | "
+             "paper's direction here (PnP + fusion) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
     cnt = lambda c: "–" if not c else f"{c['pnp']} / {c['detector']}"  # noqa: E731
     for name, r in results.items():
@@ -187,6 +189,7 @@ def format_markdown(results: dict) -> str:
         stu = "–" if r.get("student_cm") is None else f"{r['student_cm']:.1f}"
         hyb = "–" if r.get("hybrid_iou") is None else f"{r['hybrid_iou']:.2f} ({cnt(r.get('hybrid_counts'))})"
         lines.append(f"| {name} | {r['title']} | {lab} | {stu} | {f(r['pnp'])} | {f(r['pnp_fusion'])} | "
+                     f"{f(r.get('pnp_fusion_ivw'))} | {f(r.get('base_student_score'))} | "
                      f"{cnt(r.get('pnp_counts'))} | {hyb} | {v[name]} |")
     any_row = next(iter(results.values()), None)
     if any_row:
@@ -199,6 +202,9 @@ def format_markdown(results: dict) -> str:
             q = reference_stats(results, field=field)
             if q is not None:
                 extra += f", {what} {q['mean']:.1f} ± {q['sd']:.1f} cm ({q['min']:.1f}–{q['max']:.1f})"
+        iv = reference_stats(results, field="pnp_fusion_ivw")
+        if iv is not None:
+            extra = f", pnp_fusion_ivw {iv['mean']:.2f} ± {iv['sd']:.2f}" + extra
         lines.append(f"Row M over {st['n']} seeds: PnP + fusion {st['mean']:.2f} ± {st['sd']:.2f} "
                      f"(min {st['min']:.2f}, max {st['max']:.2f}), PnP only {sp['mean']:.2f} ± {sp['sd']:.2f}"
                      f"{extra} (mean ± sample sd). Every other row is one seed (run.seed of the config).")

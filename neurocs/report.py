@@ -320,6 +320,14 @@ def headline(variants: dict[str, dict], primary: str | None, label_cm, student_c
         lines.append(f"**NeurOCS (`{prim}`) {verdict} its base detector: "
                      f"{ap['primary']:.2f} vs {ap['base']:.2f} AP40 3D Moderate, {_ratio(ap['primary'], ap['base'])}"
                      f" the detector.**")
+    parts = [(n, _ap(variants[n])) for n in ("pnp", "pnp_fusion", "base_student_score") if n in variants and n != prim]
+    parts = [(n, a) for n, a in parts if a is not None]
+    if parts and ap["base"] is not None:
+        what = {"pnp": "PnP boxes alone", "pnp_fusion": "the paper's 50/50 depth fusion",
+                "base_student_score": "the detector's boxes with the student's score (the score alone)"}
+        lines.append("Beside it: " + "; ".join(f"{what[n]} (`{n}`) {a:.2f} ({_ratio(a, ap['base'])})" for n, a in parts)
+                     + ".")
+        fig["beside"] = dict(parts)
     if orc and ap["oracle"] is not None:
         lines.append(f"With exact NOCS (the oracle bound, `{orc}`) the same PnP, score and fusion reach "
                      f"{ap['oracle']:.2f} ({_ratio(ap['oracle'], ap['base'])} the detector).")

@@ -526,7 +526,11 @@ def localize_split(ctx: StageContext, setup: dict, split: str) -> tuple[dict, di
         return m, None, None
     primary = sec.primary if sec.primary else ("pnp_fusion" if sec.fusion else "pnp")
     if primary not in variants:
-        raise PipelineError(f"stage4.primary = {primary!r} is not a variant of this run ({', '.join(variants)})")
+        need = (" (it needs the student's held-out train frames, stage3.holdout_fraction > 0, and a detector "
+                "calibration split, stage4.hybrid_calibration_split)" if primary in ("pnp_fusion_ivw", "base_student_score")
+                else "")
+        raise PipelineError(f"stage4.primary = {primary!r} is not a variant of this run{need}; this run has: "
+                            f"{', '.join(variants)}")
     ev = write_and_evaluate(ctx, sd, variants, split, primary)
     m["AP40"] = {n: {"3d_moderate": r["AP40"]["3d"]["moderate"], "bev_moderate": r["AP40"]["bev"]["moderate"]}
                  for n, r in ev.items()}

@@ -23,7 +23,7 @@ def test_kitti_config_loads():
 
 def test_synthetic_long_config_loads():
     cfg = load_config(REPO / "configs" / "synthetic_long.yaml")
-    assert cfg.synth.frames == 600 and cfg.stage3.epochs == 48 and cfg.stage3.bf16 == "auto"
+    assert cfg.synth.frames == 600 and cfg.stage3.epochs == 64 and cfg.stage3.bf16 == "auto"
     assert Path(cfg.run.runs_dir) == REPO / "runs"
 
 

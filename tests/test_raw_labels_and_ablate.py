@@ -53,7 +53,9 @@ def test_ablation_verdicts():
     assert "| noKL | k | 6.2 (98 %) | 24.0 | 9.00 | 13.00 | – | – |" in A.format_markdown(res)
     res["noKL"].update(pnp_counts={"pnp": 400, "detector": 54}, hybrid_iou=14.5,
                        hybrid_counts={"pnp": 200, "detector": 254})
-    assert "| 9.00 | 13.00 | 400 / 54 | 14.50 (200 / 254) |" in A.format_markdown(res)
+    assert "| 9.00 | 13.00 | – | – | 400 / 54 | 14.50 (200 / 254) |" in A.format_markdown(res)
+    res["noKL"].update(pnp_fusion_ivw=17.25, base_student_score=15.5)
+    assert "| 9.00 | 13.00 | 17.25 | 15.50 | 400 / 54 |" in A.format_markdown(res)
     with pytest.raises(ValueError, match="unknown ablation rows"):
         A.run_ablation(None, [], ["nope"])
 

@@ -364,7 +364,10 @@ def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
     ctx = StageContext(cfg=cfg, section=cfg.stage3, data=DataSource(root, root, "boxworld", False),
                        inputs={"stage2_labels": lab}, work_dir=work, key="k3", device="cpu", progress=False)
     # a kill after epoch 1 leaves a checkpoint; the rerun resumes from it
-    L = LabelSet.load(lab / "labels_train.h5")
+    # the stage trains on the frames it does not hold out (stage 4 calibrates on those)
+    L, held = LabelSet.load(lab / "labels_train.h5").holdout(cfg.stage3.holdout_fraction, cfg.run.seed)
+    assert held and not set(held) & set(L.frame_id.tolist())
+
     class Killed(Exception):
         pass
 
@@ -386,6 +389,7 @@ def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
     st = load_student(work / "model.pt", "cpu")
     assert (st.crop_size, st.enlarge, st.mask_context) == (32, 1.0, False)
     assert st.meta["train_instances"] == len(L) and st.meta["crop_size"] == 32
+    assert (work / "holdout_frames.txt").read_text().split() == held and st.meta["holdout_frames"] == len(held)
     img = ImageCache(root / "training" / "image_2", L.frame_id)[L.frame_id[0]]
     crops, wins = st.make_crops(img, L.bbox[:3])
     assert crops.shape == (3, 3, 32, 32) and wins.shape == (3, 4)
@@ -424,8 +428,8 @@ def test_train_split_trainval_stage3_reads_the_labels_stage2_wrote(tmp_path):
     ctx = StageContext(cfg=cfg, section=cfg.stage3, data=data, inputs={"stage2_labels": lab}, work_dir=tmp_path / "s3",
                        key="k3", device="cpu", progress=False)
     out = STAGE.run(ctx)
-    n = len(LabelSet.load(lab / "labels_trainval.h5"))
-    assert out["train_instances"] == n and load_student(tmp_path / "s3" / "model.pt", "cpu").meta["labels_file"] == \
+    kept, held = LabelSet.load(lab / "labels_trainval.h5").holdout(cfg.stage3.holdout_fraction, cfg.run.seed)
+    assert out["train_instances"] == len(kept) and out["holdout_frames"] == len(held) and load_student(tmp_path / "s3" / "model.pt", "cpu").meta["labels_file"] == \
         "labels_trainval.h5"
     (lab / "labels_trainval.h5").rename(lab / "labels_train.h5")
     with pytest.raises(FileNotFoundError, match=r"labels_trainval.h5: stage 3 trains on .*labels_train.h5"):
