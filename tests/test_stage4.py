@@ -477,3 +477,33 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
         assert len(pnp) == len(nos) == len(det)
         np.testing.assert_allclose(nos.score, det.score, atol=1e-4)
         assert (pnp.score <= det.score + 1e-4).all() and (pnp.score >= 0).all()
+
+
+def test_pnp_calibration_needs_held_out_frames_of_the_train_split(tiny_world, tmp_path):
+    """The student's calibration frames come from stage 3's holdout_frames.txt: none listed -> the calibrated
+    fusion is off with a warning (and a primary that needs it is an error naming what it needs); a frame that
+    is not in the train split is an error naming the file."""
+    from neurocs.config import load_config
+    from neurocs.pipeline import DataSource, PipelineError, StageContext
+    from stage3_student.model import Student
+    art = tmp_path / "student"
+    art.mkdir()
+    torch.manual_seed(0)
+    torch.save(Student(backbone="resnet18", crop_size=32, bf16=False).checkpoint(), art / "model.pt")
+    data = DataSource(root=tiny_world, detections=tiny_world / "detections", identity="tiny", synthetic=True)
+
+    def ctx(*extra):
+        cfg = load_config(None, ["run.device=cpu", "run.progress=false", "dataset.max_frames=2", *extra])
+        work = tmp_path / f"work{len(list(tmp_path.iterdir()))}"
+        work.mkdir()
+        return StageContext(cfg=cfg, section=cfg.stage4, data=data, inputs={"stage3_student": art}, work_dir=work,
+                            key="k", device="cpu", progress=False)
+    (art / "holdout_frames.txt").write_text("")
+    with pytest.warns(UserWarning, match="pnp_fusion_ivw disabled"):
+        assert D._setup(ctx())["pnp_calibration"] is None
+    with pytest.warns(UserWarning, match="pnp_fusion_ivw disabled"), \
+            pytest.raises(PipelineError, match=r"pnp_fusion_ivw.*holdout_fraction"):
+        D.run(ctx("stage4.primary=pnp_fusion_ivw"))
+    (art / "holdout_frames.txt").write_text("999999\n")
+    with pytest.raises(PipelineError, match=r"holdout_frames.txt: held-out frames \['999999'\] are not in the train"):
+        D._setup(ctx())
