@@ -1,8 +1,9 @@
-# A longer synthetic run (issue 14's "longer configuration"): 3x the world and 2x the student's epochs,
-# bf16 only where the CPU has native bf16 (stage3.bf16: auto). Estimated from the measured per-step costs
-# of the default run: ~30-40 min on 2 AMX cores (world ~4 min, stage 1 ~6, stage 2 ~5, stage 3 ~16-25,
-# stage 4 ~2), about 2x that on a CPU without AMX; minutes on one GPU.
-# NOT YET MEASURED end to end: its AP figures are not in README until a run has produced them.
+# A longer synthetic run (issue 14's "longer configuration"): 3x the world, 4x the student's steps (64 epochs on
+# 3x the cars), L1 NOCS loss, bf16 only where the CPU has native bf16 (stage3.bf16: auto).
+# Measured (seed 0, 2-core Sapphire-Rapids-class Xeon with AMX, float32 matmul 272 GFLOP/s): ~43 min
+# (world ~3.5 min, stage 1 670 s, stage 2 297 s, stage 3 1,321 s, stage 4 44 s), peak RSS 2.16 GB; about
+# 1.25x the stage-3 time on a CPU without native bf16. AP40 3D Moderate: base 15.66, pnp 15.24 (0.97x),
+# pnp_fusion 25.64 (1.64x), pnp_fusion_ivw 31.00 (1.98x), oracle 39.13; student 9.4 cm (README).
 #   neurocs-pipeline --config configs/synthetic_long.yaml run --stages all
 # Relative paths resolve against this folder.
 run:
