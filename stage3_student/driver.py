@@ -31,6 +31,7 @@ from neurocs import collective as C
 from neurocs import geometry as geo
 from neurocs import seeds
 from neurocs.atomic import atomic_torch_save, atomic_write_text
+from neurocs.splits import HOLDOUT_FILE, holdout_text
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.labels_h5 import label_file_name
 from neurocs.stage import StageContext, StageSpec
@@ -351,7 +352,7 @@ def run(ctx: StageContext) -> dict:
             "labels_file": train_path.name, "key": ctx.key, "holdout_frames": len(holdout), **res.model.meta}
     res.model.meta = meta
     # the held-out train frames (never trained on): stage 4 measures the student's PnP errors there
-    atomic_write_text(Path(ctx.work_dir) / HOLDOUT_FILE, "".join(f"{f}\n" for f in holdout))
+    atomic_write_text(Path(ctx.work_dir) / HOLDOUT_FILE, holdout_text(holdout))
     atomic_torch_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
     (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
     panels = write_student_panels(res.model, val_sets, sec, ctx.device, Path(ctx.work_dir))   # student vs labels
@@ -364,9 +365,6 @@ def run(ctx: StageContext) -> dict:
         out["processes"] = shard.count
     out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in last.items() if k != "epoch"})
     return out
-
-
-HOLDOUT_FILE = "holdout_frames.txt"
 
 
 STAGE = StageSpec(name="stage3_student", number=3, section="stage3", inputs=lambda cfg: ("stage2_labels",), run=run,

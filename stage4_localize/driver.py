@@ -47,6 +47,7 @@ from neurocs import kitti
 from neurocs import viz
 from neurocs.dataset import KittiDataset
 from neurocs.seeds import stage4_solve_seed
+from neurocs.splits import read_holdout
 from neurocs.stage import PipelineError, StageContext, StageSpec
 from stage4_localize import analysis as A
 from stage4_localize import localize as L
@@ -409,9 +410,7 @@ def detector_calibration(ctx: StageContext, split: str) -> dict | None:
 def pnp_calibration(ctx: StageContext, setup: dict) -> dict | None:
     """The student's PnP errors on the train frames stage 3 held out of training (its ``holdout_frames.txt``):
     the variance profile pnp_fusion_ivw weighs the PnP with. None (variant off, with a warning) without them."""
-    from stage3_student.driver import HOLDOUT_FILE
-    path = Path(ctx.inputs["stage3_student"]) / HOLDOUT_FILE
-    ids = [x.strip() for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+    path, ids = read_holdout(Path(ctx.inputs["stage3_student"]))
     if not ids:
         warnings.warn(f"stage4: pnp_fusion_ivw disabled: {path} lists no held-out frames (stage3.holdout_fraction = 0 "
                       f"or a student from before it)")

@@ -436,7 +436,7 @@ def test_train_split_trainval_stage3_reads_the_labels_stage2_wrote(tmp_path):
         STAGE.run(dataclasses.replace(ctx, work_dir=tmp_path / "s3b"))
 
 
-def test_holdout_frames_are_whole_seeded_and_disjoint():
+def test_holdout_frames_are_whole_seeded_and_disjoint(tmp_path):
     from stage3_student.data import LabelSet
     n = 40
     frame = np.array([f"{i // 4:06d}" for i in range(n)])               # 10 frames x 4 instances
@@ -448,6 +448,12 @@ def test_holdout_frames_are_whole_seeded_and_disjoint():
     assert not set(out) & set(keep.frame_id.tolist()) and len(keep) == n - 8      # whole frames
     assert ls.holdout(0.2, seed=3)[1] == out                                      # seeded
     assert len({tuple(ls.holdout(0.2, seed=s)[1]) for s in range(10)}) > 3       # and the seed matters
+    from neurocs.splits import HOLDOUT_FILE, holdout_text, read_holdout
+    d = tmp_path / "artifact"
+    d.mkdir()
+    assert read_holdout(d) == (d / HOLDOUT_FILE, [])                               # no list: no frames
+    (d / HOLDOUT_FILE).write_text(holdout_text(out))
+    assert read_holdout(d) == (d / HOLDOUT_FILE, out)                              # round trip
     same, none = ls.holdout(0.0, seed=3)
     assert same is ls and none == []
     with pytest.raises(ValueError, match="holdout_fraction"):
