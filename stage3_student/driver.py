@@ -359,8 +359,8 @@ def run(ctx: StageContext) -> dict:
     board.image_files("student", panels, sec.epochs)
     board.close()
     last = res.history[-1] if res.history else {}
-    out = {"train_instances": len(labels), "holdout_frames": len(holdout), "epochs": sec.epochs, "train_seconds": round(res.seconds, 2),
-           "resumed_from_epoch": res.resumed_from}
+    out = {"train_instances": len(labels), "holdout_frames": len(holdout), "epochs": sec.epochs,
+           "train_seconds": round(res.seconds, 2), "resumed_from_epoch": res.resumed_from}
     if shard.distributed:
         out["processes"] = shard.count
     out.update({k: (round(v, 5) if isinstance(v, float) else v) for k, v in last.items() if k != "epoch"})

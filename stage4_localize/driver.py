@@ -10,7 +10,8 @@ took the PnP box and that kept the detector's, and why:
     variants/<name>/<split>/data/         base, pnp, pnp_fusion, pnp_fusion_ivw, base_student_score, hybrid_iou,
                                           base_rescored, base_pnp_yaw, pnp_fusion_no_tta, pnp_fusion_no_score,
                                           oracle_pnp[_fusion], swap_* (oracle swaps)
-    results/<split>/data/NNNNNN.txt       the primary variant (stage4.primary; default pnp_fusion)
+    results/<split>/data/NNNNNN.txt       the primary variant (stage4.primary; pipeline.yaml: pnp_fusion_ivw;
+                                          unset: pnp_fusion, or pnp without fusion)
     eval.json                             {split: {variant: AP tables + "counts" + "description" + "oracle"}}
     eval_table.txt, pr_<split>.png, pictures/<split>_<fid>.png
     analysis.json, analysis/*.png         error analysis (stage4_localize.analysis)
@@ -20,7 +21,7 @@ IoU by depth for hybrid_iou, its error variances for pnp_fusion_ivw) and the stu
 train frames stage 3 held out of training (``holdout_frames.txt`` of its artifact): never the evaluated split.
 
 A PnP variant takes the PnP box for every detection with a solution; only true failures (too few
-correspondences, non-finite, behind the camera; oracle: no matching GT) keep the detector's row.
+correspondences, non-finite, behind the camera or beyond 200 m; oracle: no matching GT) keep the detector's row.
 
 Under torchrun (``ctx.shard.group``) each rank gathers the correspondences (student forward passes) of
 its contiguous block of frames; the blocks are all-gathered in frame order, rank 0 solves every detection
@@ -319,7 +320,7 @@ def build_variants(ctx: StageContext, setup: dict, sd: SplitDetections, sols: di
         fused = out["pnp_fusion"]
         out["pnp_fusion_no_score"] = V._take(base, fused.own, fused.center, fused.dims, fused.yaw, sd.score, fused.why,
                                              "pnp_fusion scored by the detector score only")
-        if setup.get("pnp_calibration") is not None:
+        if setup["pnp_calibration"] is not None:
             cal = setup["calibration"]
             out["pnp_fusion_ivw"] = V.ivw_fusion_variant(
                 base, out["pnp"], A.variance_at(cal["fusion_profile"], sd.depth),
@@ -377,16 +378,22 @@ def write_and_evaluate(ctx: StageContext, sd: SplitDetections, variants: dict, s
 
 # ------------------------------------------------------------------------------------------ analysis
 
-def open_split(ctx: StageContext, split: str, classes) -> tuple[KittiDataset, SplitDetections]:
-    """The split's dataset and its base-detector detections."""
+def open_split(ctx: StageContext, split: str, classes, frame_ids: list[str] | None = None,
+               listed_in: Path | None = None) -> tuple[KittiDataset, SplitDetections]:
+    """The split's dataset and the base detector's detections of its frames (or of ``frame_ids``, which must
+    belong to the split: an error naming ``listed_in``, the file that lists them, otherwise)."""
     ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
-    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ds.frame_ids}
-    return ds, read_detections(ctx.data.detections / split, ds.frame_ids, classes, calibs)
+    ids = ds.frame_ids if frame_ids is None else list(frame_ids)
+    unknown = sorted(set(ids) - set(ds.frame_ids))
+    if unknown:
+        raise PipelineError(f"{listed_in}: frames {unknown[:5]} are not in the {split} split")
+    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ids}
+    return ds, read_detections(ctx.data.detections / split, ids, classes, calibs)
 
 
 def match_gt(ds: KittiDataset, sd: SplitDetections, classes) -> A.GTMatch:
-    """Every detection's GT box (greedy 2D IoU >= MATCH_IOU over the split's label files)."""
-    labels = {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in ds.frame_ids}
+    """Every detection's GT box (greedy 2D IoU >= MATCH_IOU over the label files of its frames)."""
+    labels = {fid: kitti.read_label(ds.train_dir / "label_2" / f"{fid}.txt") for fid in sd.frame_ids}
     return A.match_split(sd.frame_of, sd.row_of, sd.frame_ids, {f: d.bbox for f, d in sd.dets.items()},
                          labels, classes, L.MATCH_IOU)
 
@@ -416,12 +423,7 @@ def pnp_calibration(ctx: StageContext, setup: dict) -> dict | None:
                       f"or a student from before it)")
         return None
     sec, classes, split = ctx.section, setup["classes"], ctx.cfg.dataset.train_split
-    ds = KittiDataset(ctx.data.root, split, ctx.cfg.dataset, load_lidar=False, load_depth=False)
-    unknown = sorted(set(ids) - set(ds.frame_ids))
-    if unknown:
-        raise PipelineError(f"{path}: held-out frames {unknown[:5]} are not in the {split} split")
-    calibs = {fid: kitti.read_calib(ds.train_dir / "calib" / f"{fid}.txt").P2 for fid in ids}
-    sd = read_detections(ctx.data.detections / split, ids, classes, calibs)
+    ds, sd = open_split(ctx, split, classes, ids, listed_in=path)
     gt = match_gt(ds, sd, classes)
     g = gather(ctx, {**setup, "want_oracle": False, "pictures": {"holdout": set()}}, ds, sd, "holdout", None,
                no_tta=False)

@@ -36,6 +36,7 @@ import numpy as np
 
 from neurocs import geometry as geo
 from stage4_localize import localize as L
+from stage4_localize.analysis import FUSION_PARAMS, viewing_angles
 
 
 @dataclass
@@ -105,7 +106,6 @@ def ivw_fusion_variant(base: Base, pnp: Variant, var_det: dict, var_pnp: dict, c
     v_pnp)``, with variances calibrated on held-out data (``var_*``: analysis.variance_at, [N] per parameter;
     depth as relative error). Where the two differ by more than ``gate`` combined standard deviations (e.g.
     a flipped yaw) the parameter keeps the detector's value. Size: the detector's. Score: the PnP variant's."""
-    from stage4_localize.analysis import FUSION_PARAMS, viewing_angles
     own = pnp.own
     zd, zp = base.center[:, 2], np.where(own, pnp.center[:, 2], base.center[:, 2])
     ad, ap = viewing_angles(base.center, base.b), viewing_angles(np.where(own[:, None], pnp.center, base.center), base.b)

@@ -14,7 +14,7 @@ import pytest
 from neurocs import viz
 from neurocs.config import load_config
 from neurocs.progress import LineProgress, progress_bar
-from neurocs.report import collect_variants, config_differences, limit_sentence, write_report
+from neurocs.report import collect_variants, config_differences, headline, limit_sentence, write_report
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
@@ -323,3 +323,18 @@ def test_board_round_trip_and_purge_after_resume(tmp_path):
     assert set(ea.Tags()["scalars"]) == {"loss", "eval/iou"} and ea.Tags()["images"] == ["panel"]
     off = open_board(tmp_path / "off", enabled=False)
     assert off(5, {"loss": 1.0}) is None and not (tmp_path / "off").exists()
+
+
+def test_headline_names_the_primary_and_puts_the_others_beside_it():
+    def v(ap):
+        return {"ap40": {"3d": {"moderate": ap}}, "counts": {"pnp": 9, "detector": 1, "failed": {}}}
+    variants = {"base": v(16.0), "pnp": v(8.0), "pnp_fusion": v(12.0), "pnp_fusion_ivw": v(24.0),
+                "base_student_score": v(18.0)}
+    lines, fig = headline(variants, "pnp_fusion_ivw", 5.8, 15.8)
+    assert lines[0].startswith("**NeurOCS (`pnp_fusion_ivw`) beats its base detector: 24.00 vs 16.00")
+    beside = next(l for l in lines if l.startswith("Beside it:"))
+    assert "(`pnp`) 8.00 (0.50×)" in beside and "(`pnp_fusion`) 12.00 (0.75×)" in beside
+    assert "(`base_student_score`) 18.00 (1.12×)" in beside and "pnp_fusion_ivw" not in beside
+    assert fig["beside"] == {"pnp": 8.0, "pnp_fusion": 12.0, "base_student_score": 18.0}
+    # the primary itself is never listed beside itself
+    assert "beside" not in headline({"base": v(16.0), "pnp": v(8.0)}, "pnp", None, None)[1]

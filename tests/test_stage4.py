@@ -505,5 +505,5 @@ def test_pnp_calibration_needs_held_out_frames_of_the_train_split(tiny_world, tm
             pytest.raises(PipelineError, match=r"pnp_fusion_ivw.*holdout_fraction"):
         D.run(ctx("stage4.primary=pnp_fusion_ivw"))
     (art / "holdout_frames.txt").write_text("999999\n")
-    with pytest.raises(PipelineError, match=r"holdout_frames.txt: held-out frames \['999999'\] are not in the train"):
+    with pytest.raises(PipelineError, match=r"holdout_frames.txt: frames \['999999'\] are not in the train"):
         D._setup(ctx())
