@@ -28,12 +28,15 @@ stage2:
 
 stage3:
   backbone: resnet18        # paper: resnet50 (configs/kitti.yaml)
+  backbone_width: 32        # half of torchvision's width, layer4 left out, a 32-channel decoder: 0.37 vs 1.51 GFLOP
+  backbone_stages: 3        #   per crop, more steps in the same seconds (bench/bench_student.py, docs/RESULTS.md)
+  decoder_channels: 32
   crop_size: 64
-  epochs: 48                # 24 -> 48: student 21.0 -> 15.9 cm, pnp_fusion_ivw 21.15 -> 22.18 (seed 0, README)
-  lr: 0.002
+  epochs: 50                # ~290 s of float32 training on 2 cores of ~200 GFLOP/s (bench_student)
+  lr: 0.004
   nocs_loss: l1             # measured over 3 seeds: PnP + fusion 9.92 +- 1.36 AP40 3D Mod vs 5.88 +- 1.62 with l2 (README)
   holdout_fraction: 0.15    # train frames kept out of training: stage 4 calibrates pnp_fusion_ivw on them
-  val_every: 8
+  val_every: 10
   bf16: auto                # bf16 only where the CPU (or GPU) has native bf16: 1.25x here at the same error (README)
 
 stage4:

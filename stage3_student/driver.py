@@ -54,12 +54,25 @@ def build_student(sec, device: str = "cpu") -> Student:
     (neurocs.hw)."""
     m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                 decoder_channels=sec.decoder_channels, score_channels=sec.score_channels,
-                bf16=resolve_bf16(sec.bf16, device))
+                bf16=resolve_bf16(sec.bf16, device), backbone_width=sec.backbone_width,
+                backbone_stages=sec.backbone_stages)
     m.meta["bf16"] = m.bf16
     if sec.pretrained:
+        if sec.backbone_width != 64:
+            raise ValueError(f"stage3.pretrained = {sec.pretrained}: a torchvision checkpoint has the stem width 64, "
+                             f"but stage3.backbone_width = {sec.backbone_width}")
         missing, _ = load_pretrained_backbone(m.backbone, sec.pretrained)
         m.meta["pretrained_missing_keys"] = len(missing)
     return m
+
+
+def make_optimizer(model: torch.nn.Module, sec) -> torch.optim.Optimizer:
+    """AdamW of a stage-3 config, torch's fused kernel (one pass over all parameters: 15 vs 74 ms a step
+    for ResNet-18 on 2 CPU cores, bench_student) where this torch has it, the per-parameter loop otherwise."""
+    try:
+        return torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
 
 
 def pnp_options(sec) -> PnPOptions:
@@ -103,7 +116,7 @@ class ShardLoss(torch.nn.Module):
         sec, model = self.sec, self.model
         pred = model(batch.crops)
         f = torch.tensor(loss_denominators(batch), dtype=dens.dtype, device=dens.device) / dens   # exactly 1 for one rank
-        lm = mask_loss(pred.fg_prob, batch.mask) * f[0]
+        lm = mask_loss(pred.fg_prob, batch.mask, sec.mask_loss, pred.mask_logit) * f[0]
         ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid, sec.nocs_loss) * f[1]
         lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid) * f[2]
         ls = torch.zeros((), device=lm.device)
@@ -128,6 +141,8 @@ def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: to
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
+
+FEW_POINTS_MIN = 8   # stage 4's MIN_POINTS: fewer foreground pixels in a crop and its PnP is not attempted
 
 def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool = False) -> tuple[LabelSet, ImageCache]:
     """A LabelSet of the split's instances with the *exact* NOCS / visible mask of the synthetic world,
@@ -164,8 +179,13 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
 
 @torch.no_grad()
 def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, device: str, tta: bool,
-                     seed: int = 0, batch_size: int = 64) -> dict:
-    """Validation metrics on GT boxes (see the module docstring). Returns a flat dict of floats."""
+                     seed: int = 0, batch_size: int = 64, per_instance: dict | None = None) -> dict:
+    """Validation metrics on GT boxes (see the module docstring). Returns a flat dict of floats.
+
+    ``few_points_frac``: the share of instances whose crop has fewer than ``FEW_POINTS_MIN`` pixels of
+    fg_prob > 0.5 (the PnP of stage 4 leaves such a detection unsolved). ``per_instance`` (a dict) receives
+    per-instance arrays in label order: ``nocs_err_cm_median`` (NaN without a valid pixel), ``mask_iou``,
+    ``few_points`` (bool)."""
     from scipy.stats import spearmanr
     was = model.training
     model.eval()
@@ -173,7 +193,7 @@ def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, 
     loader = BatchLoader(images, labels, params, batch_size, augment=False, drop_last=False, prefetch=0)
     rng = seeds.rng(seed, 99)
     gen = torch.Generator().manual_seed(seeds.stage3_eval_pnp_seed(seed))
-    errs, ious_mask, score_pred, score_true = [], [], [], []
+    errs, ious_mask, score_pred, score_true, inst_err, fg_count = [], [], [], [], [], []
     opts = pnp_options(sec)
     for batch in loader:
         b = batch.to(device)
@@ -181,7 +201,10 @@ def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, 
         lhw = torch.from_numpy(geo.dims_hwl_to_lhw(batch.box[:, :3].numpy())).float().to(device)
         e = torch.linalg.vector_norm((pred.nocs - b.nocs) * lhw[:, None, None], dim=-1) * 100.0
         errs.append(e[b.nocs_valid].float().cpu().numpy())
+        valid = b.nocs_valid.flatten(1)
+        inst_err.append(torch.where(valid, e.flatten(1), torch.nan).nanmedian(1).values.float().cpu().numpy())
         pf = pred.fg_prob > 0.5
+        fg_count.append(pf.flatten(1).sum(1).cpu().numpy())
         gt = b.mask > 0.5
         inter = (pf & gt).flatten(1).sum(1).float()
         union = (pf | gt).flatten(1).sum(1).float()
@@ -192,10 +215,15 @@ def evaluate_student(model: Student, labels: LabelSet, images: ImageCache, sec, 
             score_true.append(tg.iou.cpu().numpy())
     model.train(was)
     err = np.concatenate(errs) if errs else np.zeros(0)
+    few = np.concatenate(fg_count) < FEW_POINTS_MIN
     out = {"instances": float(len(labels)),
            "nocs_err_cm_median": float(np.median(err)) if len(err) else float("nan"),
            "nocs_err_cm_p90": float(np.percentile(err, 90)) if len(err) else float("nan"),
-           "mask_iou": float(np.concatenate(ious_mask).mean())}
+           "mask_iou": float(np.concatenate(ious_mask).mean()),
+           "few_points_frac": float(few.mean())}
+    if per_instance is not None:        # the per-instance figures behind the means (breakdowns)
+        per_instance.update(nocs_err_cm_median=np.concatenate(inst_err), mask_iou=np.concatenate(ious_mask),
+                            few_points=few)
     if score_pred:
         sp, st = np.concatenate(score_pred), np.concatenate(score_true)
         rho = spearmanr(sp, st).statistic if (sp.std() > 0 and st.std() > 0) else float("nan")
@@ -211,6 +239,7 @@ class TrainResult:
     history: list[dict]       # one dict per epoch (what metrics.jsonl holds)
     seconds: float            # training wall time of this call (excluding resumed epochs)
     resumed_from: int         # epochs already done when this call started
+    training: TrainingRun | None = None   # its resumable state: ``finish()`` once the artifact is written
 
 
 def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, device: str = "cpu", seed: int = 0,
@@ -232,13 +261,16 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     model = build_student(sec, device).to(device).to(memory_format=torch.channels_last)
     if shard.distributed and torch.device(device).type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
+    opt = make_optimizer(model, sec)
+    ema = weight_average(model, sec)
     steps_per_epoch = max(1, len(labels) // sec.batch_size) if len(labels) >= sec.batch_size else 1
     history: list[dict] = []
 
     def load(ck: dict) -> int:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
+        if ema is not None:
+            ema.load_state_dict(ck["ema"])
         history[:] = list(ck["history"])
         return int(ck["epoch"])
 
@@ -252,23 +284,39 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     bar = tqdm(total=steps_per_epoch * sec.epochs, initial=start * steps_per_epoch, desc="stage3 train",
                disable=not progress)
     for epoch in range(start, sec.epochs):
-        rec = _train_epoch(loss_fn, opt, images, labels, sec, epoch, steps_per_epoch, seed, shard, device, bar)
+        rec = _train_epoch(loss_fn, opt, images, labels, sec, epoch, steps_per_epoch, seed, shard, device, bar, ema)
         if shard.is_main and ((epoch + 1) % max(1, sec.val_every) == 0 or epoch + 1 == sec.epochs):
+            judged = model if ema is None else ema.module
             for prefix, (vl, vi) in val_sets.items():
-                for k2, v in evaluate_student(model, vl, vi, sec, device, sec.val_tta, seed).items():
+                for k2, v in evaluate_student(judged, vl, vi, sec, device, sec.val_tta, seed).items():
                     rec[f"{prefix}_{k2}"] = float(v)
         history.append(rec)
         tr.log(epoch + 1, {k: v for k, v in rec.items() if k != "epoch"})
-        tr.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                 "history": history})
+        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1, "history": history}
+        if ema is not None:
+            state["ema"] = ema.state_dict()
+        tr.save(state)
         tr.progress(epoch + 1)
     bar.close()
+    if ema is not None:                       # the published student is the weight average
+        model.load_state_dict(ema.module.state_dict())
     model.eval()
-    return TrainResult(model, history, time.perf_counter() - t_start, start)
+    return TrainResult(model, history, time.perf_counter() - t_start, start, tr)
+
+
+def weight_average(model: Student, sec):
+    """The exponential moving average of the weights (and BatchNorm statistics) with decay
+    ``sec.ema_decay`` per step, or None when it is 0 (:class:`torch.optim.swa_utils.AveragedModel`)."""
+    if not sec.ema_decay:
+        return None
+    if not 0.0 < sec.ema_decay < 1.0:
+        raise ValueError(f"stage3.ema_decay = {sec.ema_decay}: must be in [0, 1)")
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(sec.ema_decay), use_buffers=True)
 
 
 def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch: int, steps_per_epoch: int,
-                 seed: int, shard: C.Shard, device: str, bar) -> dict:
+                 seed: int, shard: C.Shard, device: str, bar, ema=None) -> dict:
     """One epoch of this rank's rows; returns the epoch record (mean global terms, lr, throughput).
     The epoch order, augmentation and size noise are functions of (seed, epoch); the PnP proposals of rank
     r come from a generator of their own."""
@@ -285,6 +333,8 @@ def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch:
         for g in opt.param_groups:
             g["lr"] = sec.lr * lr_factor(epoch * steps_per_epoch + k, total, sec.warmup_frac)
         vals = train_step(loss_fn, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard)
+        if ema is not None:
+            ema.update_parameters(ema_source(loss_fn))
         if not np.isfinite(vals[0]):
             raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: {vals.tolist()}")
         sums += vals
@@ -299,6 +349,12 @@ def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch:
     if shard.distributed:
         rec["processes"] = shard.count
     return rec
+
+
+def ema_source(loss_fn) -> Student:
+    """The student inside the (possibly DDP-wrapped) ShardLoss."""
+    inner = getattr(loss_fn, "module", loss_fn)
+    return inner.model
 
 
 def train_step(loss_fn, opt, batch, global_size: int, rng: np.random.Generator, gen: torch.Generator, sec,
@@ -354,7 +410,7 @@ def run(ctx: StageContext) -> dict:
     # the held-out train frames (never trained on): stage 4 measures the student's PnP errors there
     atomic_write_text(Path(ctx.work_dir) / HOLDOUT_FILE, holdout_text(holdout))
     atomic_torch_save(res.model.checkpoint(meta), Path(ctx.work_dir) / "model.pt")
-    (Path(ctx.work_dir) / "checkpoint.pt").unlink(missing_ok=True)
+    res.training.finish()
     panels = write_student_panels(res.model, val_sets, sec, ctx.device, Path(ctx.work_dir))   # student vs labels
     board.image_files("student", panels, sec.epochs)
     board.close()

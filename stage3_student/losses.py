@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from neurocs import geometry as geo
@@ -35,9 +36,17 @@ __all__ = ["mask_loss", "nocs_loss", "uncertainty_nll", "score_loss", "PnPOption
            "pnp_on_batch", "crop_correspondences", "box_iou_pairs", "LossTerms"]
 
 
-def mask_loss(fg_prob: Tensor, mask: Tensor) -> Tensor:
-    """fg_prob, mask [B, S, S] -> scalar mean squared error."""
-    return ((fg_prob - mask) ** 2).mean()
+def mask_loss(fg_prob: Tensor, mask: Tensor, kind: str = "l2", logit: Tensor | None = None) -> Tensor:
+    """fg_prob, mask [B, S, S] -> scalar mean over pixels. kind: "l2" (squared error of the probability) or
+    "bce" (binary cross-entropy of the pre-sigmoid ``logit`` [B, S, S]: its gradient does not vanish where the
+    probability saturates on the wrong side, e.g. glass the net calls background)."""
+    if kind == "l2":
+        return ((fg_prob - mask) ** 2).mean()
+    if kind == "bce":
+        if logit is None:
+            raise ValueError("mask_loss: kind 'bce' needs the mask logit")
+        return F.binary_cross_entropy_with_logits(logit, mask.to(logit.dtype))
+    raise ValueError(f"mask_loss: unknown kind {kind!r} (l2, bce)")
 
 
 SMOOTH_L1_BETA = 0.05   # NOCS units (5 % of the box size) where smooth_l1 turns from quadratic to linear

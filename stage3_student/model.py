@@ -108,27 +108,36 @@ class Bottleneck(nn.Module):
         return self.relu(out + idt)
 
 
-_RESNETS = {"resnet18": (BasicBlock, (2, 2, 2, 2)), "resnet34": (BasicBlock, (3, 4, 6, 3)),
-            "resnet50": (Bottleneck, (3, 4, 6, 3))}
+_RESNETS = {"resnet10": (BasicBlock, (1, 1, 1, 1)), "resnet18": (BasicBlock, (2, 2, 2, 2)),
+            "resnet34": (BasicBlock, (3, 4, 6, 3)), "resnet50": (Bottleneck, (3, 4, 6, 3))}
 
 
 class ResNet(nn.Module):
-    """torchvision-compatible ResNet trunk without ``avgpool``/``fc``.
+    """torchvision-compatible ResNet trunk without ``avgpool``/``fc``; ``width`` is the stem's channels
+    (64 = torchvision; the stages have width x 1, 2, 4, 8 x the block's expansion).
 
-    forward(x [B, 3, H, W]) -> [c1 (stride 2, 64 ch), l1 (4), l2 (8), l3 (16), l4 (32)]."""
+    forward(x [B, 3, H, W]) -> [c1 (stride 2, width ch), l1 (4), l2 (8), l3 (16), l4 (32)]."""
 
-    def __init__(self, block, layers):
+    def __init__(self, block, layers, width: int = 64, stages: int = 4):
         super().__init__()
-        self.inplanes = 64
-        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        w = int(width)
+        if w < 8:
+            raise ValueError(f"ResNet: width must be at least 8, got {width}")
+        if stages not in (3, 4):
+            raise ValueError(f"ResNet: stages must be 3 or 4, got {stages}")
+        self.stages = int(stages)
+        self.inplanes = w
+        self.conv1 = nn.Conv2d(3, w, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.layer1 = self._make_layer(block, 64, layers[0])
-        self.layer2 = self._make_layer(block, 128, layers[1], 2)
-        self.layer3 = self._make_layer(block, 256, layers[2], 2)
-        self.layer4 = self._make_layer(block, 512, layers[3], 2)
-        self.channels = (64, 64 * block.expansion, 128 * block.expansion, 256 * block.expansion, 512 * block.expansion)
+        self.layer1 = self._make_layer(block, w, layers[0])
+        self.layer2 = self._make_layer(block, 2 * w, layers[1], 2)
+        self.layer3 = self._make_layer(block, 4 * w, layers[2], 2)
+        if self.stages == 4:
+            self.layer4 = self._make_layer(block, 8 * w, layers[3], 2)
+        e = block.expansion
+        self.channels = (w, w * e, 2 * w * e, 4 * w * e, 8 * w * e)[:1 + self.stages]
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -156,15 +165,16 @@ class ResNet(nn.Module):
         l1 = self.layer1(self.maxpool(c1))
         l2 = self.layer2(l1)
         l3 = self.layer3(l2)
-        l4 = self.layer4(l3)
-        return [c1, l1, l2, l3, l4]
+        if self.stages == 3:
+            return [c1, l1, l2, l3]
+        return [c1, l1, l2, l3, self.layer4(l3)]
 
 
-def resnet(name: str) -> ResNet:
+def resnet(name: str, width: int = 64, stages: int = 4) -> ResNet:
     if name not in _RESNETS:
         raise ValueError(f"unknown backbone {name!r} (choose from {sorted(_RESNETS)})")
     block, layers = _RESNETS[name]
-    return ResNet(block, layers)
+    return ResNet(block, layers, width, stages)
 
 
 def load_pretrained_backbone(backbone: ResNet, path: str | Path) -> tuple[list[str], list[str]]:
@@ -279,19 +289,24 @@ class Student(nn.Module):
 
     def __init__(self, backbone: str = "resnet18", crop_size: int = 64, enlarge: float = 1.0,
                  mask_context: bool = False, decoder_channels: int = 64, score_channels: int = 64,
-                 bf16: bool = True):
+                 bf16: bool = True, backbone_width: int = 64, backbone_stages: int = 4):
         super().__init__()
-        if crop_size % 32:
-            raise ValueError(f"Student: crop_size must be a multiple of 32 (ResNet stride), got {crop_size}")
+        stride = 32 if int(backbone_stages) == 4 else 16
+        if crop_size % stride:
+            raise ValueError(f"Student: crop_size must be a multiple of {stride} (the backbone's stride), got {crop_size}")
         self.kwargs = dict(backbone=backbone, crop_size=int(crop_size), enlarge=float(enlarge),
                            mask_context=bool(mask_context), decoder_channels=int(decoder_channels),
                            score_channels=int(score_channels), bf16=bool(bf16))
+        if int(backbone_width) != 64:      # recorded only when not torchvision's (older artifacts load as they are)
+            self.kwargs["backbone_width"] = int(backbone_width)
+        if int(backbone_stages) != 4:
+            self.kwargs["backbone_stages"] = int(backbone_stages)
         self.crop_size = int(crop_size)
         self.enlarge = float(enlarge)
         self.mask_context = bool(mask_context)
         self.bf16 = bool(bf16)
         self.meta: dict = {}
-        self.backbone = resnet(backbone)
+        self.backbone = resnet(backbone, backbone_width, backbone_stages)
         C = int(decoder_channels)
         self.decoder = Decoder(self.backbone.channels, C)
         self.head = nn.Sequential(_cbr(C, C), nn.Conv2d(C, 5, 1))   # mask logit, NOCS (3), log_sigma

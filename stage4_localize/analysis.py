@@ -27,6 +27,8 @@ from neurocs.iou import iou_3d
 
 DEPTH_BINS = (0.0, 20.0, 40.0, np.inf)          # metres, GT centre depth
 OCCLUSION_LEVELS = (0, 1, 2)                     # KITTI occluded field (3 = unknown is folded into 2)
+TRUNCATION_BINS = (0.0, 0.01, 0.3, np.inf)       # KITTI truncated field (0 = not truncated)
+BOX_HEIGHT_BINS = (0.0, 25.0, 40.0, np.inf)      # GT 2D box height, px (KITTI's difficulty edges 25 / 40 px)
 EDGE_PX = 2.0                                    # crop pixels within this distance of the silhouette edge
 SIGMA_BINS = (0.0, 0.02, 0.04, 0.08, 0.16, np.inf)  # predicted Laplace scale (NOCS units) for reliability
 
@@ -40,6 +42,15 @@ class GTMatch:
     yaw: np.ndarray        # [N] GT ry
     occluded: np.ndarray   # [N] int GT occlusion level (-1 unmatched)
     row: np.ndarray        # [N] GT label row in its frame (-1 unmatched)
+    truncated: np.ndarray | None = None   # [N] GT truncation (NaN unmatched)
+    box_height: np.ndarray | None = None  # [N] GT 2D box height, px (NaN unmatched)
+
+    def __post_init__(self):
+        N = len(self.matched)
+        if self.truncated is None:
+            self.truncated = np.full(N, np.nan)
+        if self.box_height is None:
+            self.box_height = np.full(N, np.nan)
 
     @property
     def depth(self) -> np.ndarray:
@@ -69,6 +80,8 @@ def match_split(frame_of: np.ndarray, row_of: np.ndarray, frame_ids, det_boxes2d
         out.yaw[sel] = gt.ry[g]
         out.occluded[sel] = np.minimum(gt.occluded[g].astype(np.int64), 2)
         out.row[sel] = g
+        out.truncated[sel] = gt.truncated[g]
+        out.box_height[sel] = gt.bbox[g, 3] - gt.bbox[g, 1]
     return out
 
 
@@ -102,8 +115,19 @@ def _stats(e: dict[str, np.ndarray], sel: np.ndarray) -> dict:
             "iou3d_mean": r(iou.mean()), "iou3d_ge_0.7": r((iou >= 0.7).mean()), "iou3d_ge_0.5": r((iou >= 0.5).mean())}
 
 
-def _bin_name(lo, hi) -> str:
-    return f"{lo:g}-{hi:g}m" if np.isfinite(hi) else f">{lo:g}m"
+def _bin_name(lo, hi, unit: str = "m") -> str:
+    return f"{lo:g}-{hi:g}{unit}" if np.isfinite(hi) else f">{lo:g}{unit}"
+
+
+def _strata(gt: GTMatch, index=None) -> dict[str, dict[str, np.ndarray]]:
+    """{table name: {bin name: bool selector}} of the detections (all, or ``index``): truncation and GT box
+    height (the by_distance / by_occlusion tables are built beside, kept in their order)."""
+    tr = gt.truncated if index is None else gt.truncated[index]
+    h = gt.box_height if index is None else gt.box_height[index]
+    return {"by_truncation": {("0" if lo == 0 else _bin_name(lo, hi, "")): (tr >= lo) & (tr < hi)
+                              for lo, hi in zip(TRUNCATION_BINS[:-1], TRUNCATION_BINS[1:])},
+            "by_box_height": {_bin_name(lo, hi, "px"): (h >= lo) & (h < hi)
+                              for lo, hi in zip(BOX_HEIGHT_BINS[:-1], BOX_HEIGHT_BINS[1:])}}
 
 
 def summarize_errors(e: dict[str, np.ndarray], gt: GTMatch) -> dict:
@@ -115,6 +139,8 @@ def summarize_errors(e: dict[str, np.ndarray], gt: GTMatch) -> dict:
         out["by_distance"][_bin_name(lo, hi)] = _stats(e, ok & (gt.depth >= lo) & (gt.depth < hi))
     for lev in OCCLUSION_LEVELS:
         out["by_occlusion"][str(lev)] = _stats(e, ok & (gt.occluded == lev))
+    for table, bins in _strata(gt).items():
+        out[table] = {b: _stats(e, ok & sel) for b, sel in bins.items()}
     return out
 
 
@@ -286,6 +312,8 @@ def summarize_nocs(R: np.ndarray, gt: GTMatch, det_index: np.ndarray) -> dict:
         out["by_distance"][_bin_name(lo, hi)] = _nocs_stats(R[(depth >= lo) & (depth < hi)])
     for lev in OCCLUSION_LEVELS:
         out["by_occlusion"][str(lev)] = _nocs_stats(R[occ == lev])
+    for table, bins in _strata(gt, np.asarray(det_index, np.int64)).items():
+        out[table] = {b: _nocs_stats(R[sel]) for b, sel in bins.items()}
     tot = R.sum(0) if len(R) else np.zeros(len(RECORD_FIELDS))
     f = {k: i for i, k in enumerate(RECORD_FIELDS)}
     for i, (lo, hi) in enumerate(zip(SIGMA_BINS[:-1], SIGMA_BINS[1:])):

@@ -63,3 +63,17 @@ def test_label_set_frame_fraction_keeps_whole_frames():
     assert set(ls.frame_fraction(0.5, 3).frame_id) == kept       # seeded
     with pytest.raises(ValueError, match="train_fraction"):
         ls.frame_fraction(0.0, 0)
+
+
+def test_mask_loss_kinds_hand_values():
+    import math
+    from stage3_student.losses import mask_loss
+    logit = torch.tensor([[[0.0, 2.0]]])
+    p, m = torch.sigmoid(logit), torch.tensor([[[1.0, 0.0]]])
+    sig2 = 1 / (1 + math.exp(-2.0))
+    assert float(mask_loss(p, m)) == pytest.approx(((0.5 - 1) ** 2 + sig2 ** 2) / 2)
+    assert float(mask_loss(p, m, "bce", logit)) == pytest.approx((math.log(2) + math.log(1 + math.exp(2.0))) / 2, rel=1e-6)
+    with pytest.raises(ValueError, match="logit"):
+        mask_loss(p, m, "bce")
+    with pytest.raises(ValueError, match="unknown"):
+        mask_loss(p, m, "dice", logit)

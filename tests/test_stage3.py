@@ -189,6 +189,74 @@ def test_resnet_shapes_and_torchvision_names(name, params, chans):
     assert not any(k.startswith("fc.") for k in keys)
 
 
+def test_resnet10_and_narrow_widths_scale_channels_and_parameters():
+    # resnet10: one BasicBlock per stage; width w: stage channels (w, w, 2w, 4w, 8w); a conv's weights scale
+    # with width^2, so half the width holds about a quarter of the parameters
+    r10 = resnet("resnet10")
+    assert [len(getattr(r10, f"layer{i}")) for i in range(1, 5)] == [1, 1, 1, 1]
+    n18, n18_32 = (sum(p.numel() for p in resnet("resnet18", w).parameters()) for w in (64, 32))
+    assert 0.24 < n18_32 / n18 < 0.26
+    net = resnet("resnet18", 16)
+    feats = net(torch.zeros(1, 3, 64, 64))
+    assert [f.shape[1] for f in feats] == [16, 16, 32, 64, 128] and net.channels == (16, 16, 32, 64, 128)
+    with pytest.raises(ValueError, match="width"):
+        resnet("resnet18", 4)
+    m = Student(backbone="resnet10", crop_size=32, backbone_width=16, bf16=False)
+    assert m.kwargs["backbone_width"] == 16 and "backbone_width" not in Student(crop_size=32, bf16=False).kwargs
+    assert Student(**m.kwargs).state_dict().keys() == m.state_dict().keys()
+    # three stages: no layer4, the deepest features at stride 16, crops a multiple of 16
+    r3 = resnet("resnet18", 32, stages=3)
+    assert not hasattr(r3, "layer4") and r3.channels == (32, 32, 64, 128)
+    assert [tuple(f.shape[1:]) for f in r3(torch.zeros(1, 3, 48, 48))] == [(32, 24, 24), (32, 12, 12), (64, 6, 6), (128, 3, 3)]
+    s3 = Student(crop_size=48, backbone_width=32, backbone_stages=3, bf16=False)
+    assert s3(torch.rand(2, 3, 48, 48)).nocs.shape == (2, 48, 48, 3)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        Student(crop_size=48, bf16=False)
+
+
+def test_pretrained_needs_torchvision_width(tmp_path):
+    from stage3_student.driver import build_student
+    sec = dataclasses.replace(load_config(None, []).stage3, pretrained=str(tmp_path / "w.pth"), backbone_width=32)
+    with pytest.raises(ValueError, match="backbone_width"):
+        build_student(sec)
+
+
+def test_fused_optimizer_takes_the_same_steps_as_the_loop():
+    from stage3_student.driver import make_optimizer
+    sec = load_config(None, ["stage3.lr=0.01", "stage3.weight_decay=0.1"]).stage3
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(6, 3), torch.nn.Linear(6, 3)
+    b.load_state_dict(a.state_dict())
+    oa, ob = make_optimizer(a, sec), torch.optim.AdamW(b.parameters(), lr=0.01, weight_decay=0.1, foreach=False)
+    for k in range(5):
+        x = torch.randn(4, 6, generator=torch.Generator().manual_seed(k))
+        for m, o in ((a, oa), (b, ob)):
+            o.zero_grad()
+            m(x).square().sum().backward()
+            o.step()
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6)
+
+
+def test_weight_average_is_the_hand_computed_ema():
+    from stage3_student.driver import weight_average
+    sec = load_config(None, ["stage3.ema_decay=0.5"]).stage3
+    m = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    ema = weight_average(m, sec)
+    seen = []
+    for v in (1.0, 3.0, 5.0):                 # the first update copies, then e <- 0.5 e + 0.5 w
+        with torch.no_grad():
+            m.weight.fill_(v)
+        ema.update_parameters(m)
+        seen.append(float(ema.module.weight.detach()))
+    assert seen == [1.0, 2.0, 3.5]
+    assert weight_average(m, load_config(None, []).stage3) is None
+    with pytest.raises(ValueError, match="ema_decay"):
+        weight_average(m, load_config(None, ["stage3.ema_decay=1.5"]).stage3)
+
+
 def test_pretrained_loading_reports_missing(tmp_path):
     src = resnet("resnet18")
     sd = {k: v.clone() for k, v in src.state_dict().items()}
@@ -458,3 +526,73 @@ def test_holdout_frames_are_whole_seeded_and_disjoint(tmp_path):
     assert same is ls and none == []
     with pytest.raises(ValueError, match="holdout_fraction"):
         ls.holdout(1.0, seed=3)
+
+
+def test_evaluate_student_counts_few_point_crops_and_reports_per_instance(box_world, tmp_path):
+    # a stand-in student that predicts the label NOCS exactly and k foreground pixels in crop k: the few-points
+    # share counts the crops below 8 pixels, the per-instance NOCS error is 0, the mask IoU is hand-known
+    from stage3_student.data import BatchLoader
+    from stage3_student.driver import FEW_POINTS_MIN, evaluate_student
+    root, _, lab = box_world
+    sec = _cfg(tmp_path, "stage3.score_head=false").stage3
+    L = LabelSet.load(lab / "labels_val.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    S = sec.crop_size
+    gt = next(iter(BatchLoader(imgs, L, CropParams.from_config(sec, False), len(L), augment=False, drop_last=False,
+                               prefetch=0)))
+
+    class Fixed(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.seen = 0
+
+        def predict(self, crops, tta_flip=True):
+            n = len(crops)
+            idx = torch.arange(self.seen, self.seen + n)
+            self.seen += n
+            fg = torch.zeros(n, S, S)
+            for j, k in enumerate(idx.tolist()):
+                fg[j].view(-1)[:k] = 1.0
+            return StudentPrediction(fg_prob=fg, nocs=gt.nocs[idx].float(), weight=torch.ones(n, S, S),
+                                     log_sigma=torch.zeros(n, S, S), features=torch.zeros(n, 4, S // 2, S // 2))
+
+    per = {}
+    out = evaluate_student(Fixed(), L, imgs, sec, "cpu", tta=False, batch_size=3, per_instance=per)
+    n = len(L)
+    few = np.arange(n) < FEW_POINTS_MIN
+    assert out["few_points_frac"] == pytest.approx(few.mean())
+    assert per["few_points"].tolist() == few.tolist()
+    valid = gt.nocs_valid.flatten(1).any(1).numpy()
+    assert np.all(per["nocs_err_cm_median"][valid] == 0) and np.isnan(per["nocs_err_cm_median"][~valid]).all()
+    g = gt.mask.flatten(1).numpy() > 0.5
+    p = np.arange(S * S)[None, :] < np.arange(n)[:, None]
+    inter, union = (g & p).sum(1), (g | p).sum(1)
+    np.testing.assert_allclose(per["mask_iou"], np.where(union > 0, inter / np.maximum(union, 1), 1.0), rtol=1e-6)
+
+
+def test_training_with_ema_publishes_and_resumes_the_average(box_world, tmp_path):
+    # the student returned (and published) is the weight average, which the checkpoint carries for a resume
+    from stage3_student.driver import train_student
+    root, _, lab = box_world
+    cfg = _cfg(tmp_path, "stage3.epochs=2", "stage3.ema_decay=0.9", "stage3.score_head=false")
+    L = LabelSet.load(lab / "labels_train.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    res = train_student(cfg.stage3, L, imgs, tmp_path / "a")
+    ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)
+    avg = {k.removeprefix("module."): v for k, v in ck["ema"].items() if k.startswith("module.")}
+    assert avg.keys() == res.model.state_dict().keys()
+    assert all(torch.equal(avg[k], v) for k, v in res.model.state_dict().items())
+    assert not all(torch.equal(ck["model"][k], v) for k, v in res.model.state_dict().items())
+
+    class Killed(Exception):
+        pass
+
+    def kill(epoch):
+        if epoch == 1:
+            raise Killed
+    with pytest.raises(Killed):
+        train_student(cfg.stage3, L, imgs, tmp_path / "b", on_progress=kill)
+    res_b = train_student(cfg.stage3, L, imgs, tmp_path / "b")
+    assert res_b.resumed_from == 1
+    for k, v in res.model.state_dict().items():
+        torch.testing.assert_close(res_b.model.state_dict()[k], v, rtol=1e-4, atol=1e-5)

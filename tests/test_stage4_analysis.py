@@ -44,6 +44,21 @@ def test_box_errors_hand_cases():
     assert s["by_distance"][">40m"] == {"n": 0}
 
 
+def test_truncation_and_box_height_tables_bin_by_the_kitti_edges():
+    gt = _gt([[1.0, 1.0, 10.0], [-2.0, 1.0, 30.0], [0.0, 1.0, 50.0], [0.0, 1.0, 15.0]], [0.0, 0.5, 1.0, 0.0])
+    gt.truncated[:] = [0.0, 0.2, 0.5, 0.3]            # 0.3 falls in >0.3 (the bins are [lo, hi))
+    gt.box_height[:] = [60.0, 30.0, 12.0, 25.0]       # 25 px is the first of 25-40px
+    e = A.box_errors(gt.center.copy(), gt.dims.copy(), gt.yaw.copy(), gt)
+    s = A.summarize_errors(e, gt)
+    assert {k: v["n"] for k, v in s["by_truncation"].items()} == {"0": 1, "0.01-0.3": 1, ">0.3": 2}
+    assert {k: v["n"] for k, v in s["by_box_height"].items()} == {"0-25px": 1, "25-40px": 2, ">40px": 1}
+    assert s["by_box_height"][">40px"]["iou3d_mean"] == pytest.approx(1.0)
+    # unmatched detections (NaN) fall in no bin
+    gt2 = _gt([[1.0, 1.0, 10.0]], [0.0], matched=[False])
+    s2 = A.summarize_errors(A.box_errors(gt2.center.copy(), gt2.dims.copy(), gt2.yaw.copy(), gt2), gt2)
+    assert all(v == {"n": 0} for v in s2["by_truncation"].values())
+
+
 def test_detector_profile_and_expected_iou():
     depth = np.r_[np.full(10, 5.0), np.full(10, 30.0), [45.0]]
     iou = np.r_[np.full(10, 0.8), np.full(10, 0.4), [0.1]]

@@ -7,7 +7,9 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class Stage3Config:
-    backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet18"  # ResNet backbone (paper: resnet50)
+    backbone: Literal["resnet10", "resnet18", "resnet34", "resnet50"] = "resnet18"  # ResNet backbone (paper: resnet50; resnet10 = one block per stage)
+    backbone_stages: int = 4  # ResNet stages used: 4 (to stride 32, torchvision's) or 3 (to stride 16: layer4, which sees 2 x 2 cells of a 64-px crop, left out)
+    backbone_width: int = 64  # channels of the ResNet stem (stages: x1, x2, x4, x8); 64 = torchvision's (a pretrained checkpoint needs 64)
     pretrained: str = field(default="", metadata={"path": True})  # local ImageNet weights (.pth) for the backbone; "" = random init; never downloaded
     crop_size: int = 64  # object crops are resized to crop_size x crop_size
     holdout_fraction: float = 0.15  # seeded whole frames of the train split kept out of training: stage 4 calibrates the student's PnP errors on them (pnp_fusion_ivw); 0 = none
@@ -22,7 +24,8 @@ class Stage3Config:
     mask_context: bool = False  # zero the image outside the 2D box after enlarging (visual-scope ablation)
     flip_aug: bool = True  # random horizontal flips with the NOCS lateral axis mirrored
     photometric_aug: bool = True  # brightness / contrast / colour jitter
-    w_mask: float = 1.0  # weight of the foreground mask L2
+    w_mask: float = 1.0  # weight of the foreground mask loss
+    mask_loss: Literal["l2", "bce"] = "l2"  # mask loss: L2 of the probability, or binary cross-entropy of the logit (stage3_student/losses.py)
     w_nocs: float = 1.0  # weight of the NOCS L2 inside the GT mask
     w_unc: float = 0.1  # weight of the uncertainty likelihood loss
     score_head: bool = True  # train the IoU score head (PnP inside the training loop)
@@ -34,6 +37,7 @@ class Stage3Config:
     prefetch: int = 2  # batches built ahead by the prefetch thread when num_workers = 0 (0 = synchronous)
     decoder_channels: int = 64  # channels of the top-down decoder (and of the features fed to the score head)
     score_channels: int = 64  # channels of the score head's convolutions
+    ema_decay: float = 0.0  # exponential moving average of the weights per step (validated and published instead of the last weights); 0 = off
     warmup_frac: float = 0.05  # fraction of the steps with a linear learning-rate warm-up (then cosine decay to 0)
     pnp_stride: int = 2  # PnP in training uses every pnp_stride-th crop pixel along each axis
     pnp_proposals: int = 32  # random-sample proposals of the PnP in training
