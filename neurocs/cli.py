@@ -196,7 +196,8 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
         from neurocs.report import write_report
     except ImportError:
         return
-    if any(r.name == "stage4_localize" for r in records):
+    from neurocs.pipeline import discover_stages
+    if any(r.name in list(discover_stages())[-1:] for r in records):     # the run reached the last stage
         path = write_report(cfg, records)
         click.echo(f"report: {path}")
 

@@ -25,7 +25,7 @@ from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.collective import Shard
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
 from neurocs.fingerprint import data_fingerprints, detections_fingerprint
-from neurocs.splits import imageset_of
+from neurocs.pending_stage3 import complete as _complete_pending
 # the stage contract lives in the leaf module neurocs.stage; re-exported for callers of neurocs.pipeline
 from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
 
@@ -37,7 +37,7 @@ def discover_stages() -> dict[str, StageSpec]:
             spec = ep.load()
         except ImportError as e:
             raise PipelineError(f"stage {ep.name} cannot be loaded ({ep.value}): {e}") from e
-        out[spec.name] = spec
+        out[spec.name] = _complete_pending(spec)   # until every stage carries its whole contract
     return dict(sorted(out.items(), key=lambda kv: kv[1].number))
 
 
@@ -72,39 +72,16 @@ def parse_stage_selection(text: str, stages: dict[str, StageSpec]) -> list[str]:
     return [n for n in stages if n in chosen]
 
 
-def check_inputs(cfg: PipelineConfig, data: "DataSource", names: list[str]) -> None:
+def check_inputs(cfg: PipelineConfig, data: "DataSource", names: list[str],
+                 stages: dict[str, StageSpec] | None = None) -> None:
     """Before the first stage runs: every input path the stages ``names`` will read exists (a typo in
-    dataset.detections must not surface after stages 1-3 have trained). Raises PipelineError naming each."""
-    ds, tr, bad = cfg.dataset, Path(data.root) / "training", []
-    nums = {int(n[5]) for n in names if n.startswith("stage") and n[5:6].isdigit()}
-    if not nums:
-        return
-    if not tr.is_dir() or not any(tr.iterdir()):
-        bad.append(f"{tr}: {'is empty' if tr.is_dir() else 'not found'} (expected image_2/, label_2/, calib/ of a KITTI root)")
-    else:
-        for sub in (ds.image_dir, "label_2", "calib"):
-            if not (tr / sub).is_dir():
-                bad.append(f"{tr / sub}: not found (dataset.image_dir = {ds.image_dir!r})" if sub == ds.image_dir
-                           else f"{tr / sub}: not found")
-        if nums & {1, 2}:
-            masks = tr / (ds.instance_dir if ds.instance_format == "png" else ds.kins_json)
-            if not masks.exists():
-                bad.append(f"{masks}: instance masks not found (dataset.instance_format = {ds.instance_format})")
-    splits = ({ds.train_split} if nums & {1, 2, 3} else set()) | ({ds.val_split} if nums & {3, 4} else set())
-    splits |= {imageset_of(s, ds) for s in cfg.stage2.splits} if 2 in nums else set()   # roles -> ImageSets names
-    splits |= set(cfg.stage4.splits) if 4 in nums else set()
-    for sp in sorted(splits):
-        f = Path(data.root) / "ImageSets" / f"{sp}.txt"
-        if not f.is_file():
-            bad.append(f"{f}: split file not found")
-    if 4 in nums:
-        for sp in cfg.stage4.splits:
-            d = Path(data.detections) / sp
-            if not d.is_dir():
-                bad.append(f"{d}: base-detector results not found (dataset.detections = {ds.detections!r}; "
-                           f"expected <detections>/<split>/NNNNNN.txt)")
-    if 3 in nums and cfg.stage3.pretrained and not Path(cfg.stage3.pretrained).is_file():
-        bad.append(f"{cfg.stage3.pretrained}: stage3.pretrained weights not found")
+    dataset.detections must not surface after stages 1-3 have trained). Each stage says what it needs
+    (``StageSpec.check_inputs``); raises PipelineError naming each missing path once, in stage order."""
+    stages = stages if stages is not None else discover_stages()
+    bad: list[str] = []
+    for n in names:
+        check = stages[n].check_inputs
+        bad += [line for line in (check(cfg, data) if check is not None else ()) if line not in bad]
     if len(bad) == 1:
         raise PipelineError(f"{bad[0]} (checked before the first stage: nothing was run)")
     if bad:
@@ -393,7 +370,6 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
     if shard is not None and shard.distributed:
         return _run_sharded(cfg, selection, force, stages, data, log, shard)
     log = log or (lambda s: print(s, file=sys.stderr))
-    real_stages = stages is None  # check_inputs knows what the registered stages read, not what stubs do
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
     D.apply_threads(D.process_threads(cfg.run.num_threads, Shard()))
@@ -403,8 +379,7 @@ def run_pipeline(cfg: PipelineConfig, selection: str = "all", force: bool = Fals
     keys = stage_keys(cfg, stages, data.identity, data.detections_identity, data_inputs)
     store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)
     fresh = {n: not force and usable(store.ref(n, keys[n]), stages[n]) for n in chosen}  # raises on a damaged one
-    if real_stages:
-        check_inputs(cfg, data, [n for n in chosen if not fresh[n]])
+    check_inputs(cfg, data, [n for n in chosen if not fresh[n]], stages)
     records: list[StageRunRecord] = []
     for name in chosen:
         spec = stages[name]
@@ -442,7 +417,6 @@ def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[
     main = shard.is_main
     user_log = log or (lambda s: print(s, file=sys.stderr))
     log = user_log if (main or not shard.group) else (lambda s: None)
-    real_stages = stages is None
     stages = stages if stages is not None else discover_stages()
     chosen = parse_stage_selection(selection, stages)
     D.apply_threads(D.process_threads(cfg.run.num_threads, shard))
@@ -458,8 +432,7 @@ def _run_sharded(cfg: PipelineConfig, selection: str, force: bool, stages: dict[
             raise PipelineError("--force with --shard would delete the other shards' parts; use it without --shard")
         data = data or prepare_data(cfg, progress=cfg.run.progress)
     decides = main or not shard.group
-    if real_stages:
-        check_inputs(cfg, data, chosen)  # on every rank (same files, same answer): all stop together
+    check_inputs(cfg, data, chosen, stages)  # on every rank (same files, same answer): all stop together
     data_inputs = stage_data_inputs(cfg, stages, data.root) if decides else {}
     keys = stage_keys(cfg, stages, data.identity, data.detections_identity, data_inputs) if decides else {}
     store = ArtifactStore(cfg.run.runs_dir, cfg.run.name)

@@ -42,9 +42,10 @@ from neurocs.atomic import atomic_write_bytes
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.progress import progress_bar
-from neurocs.stage import DataReads, StageContext, StageSpec
+from neurocs.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
 from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
+from stage1_shape import report
 from stage1_shape import train as T
 from stage1_shape.checkpoint import build_shape_model, save_shape_model
 from stage1_shape.model import Latents, ShapeModel, extract_mesh, save_mesh_ply
@@ -397,5 +398,11 @@ def data_reads(cfg) -> DataReads:
     return DataReads(splits=(cfg.dataset.train_split,), frames=parts)
 
 
+def check_inputs(cfg, data: DataSource) -> list[str]:
+    """What stage 1 reads that is missing: the frames of the train split (with instance masks) and its list."""
+    return kitti_root_problems(cfg, data, masks=True) + split_file_problems(data, (cfg.dataset.train_split,))
+
+
 STAGE = StageSpec(name="stage1_shape", number=1, section="stage1", inputs=lambda cfg: (), run=run,
-                  title="category-level deformable latent-grid NeRF", scale="ddp", data_reads=data_reads)
+                  title="category shape model", scale="ddp", data_reads=data_reads, check_inputs=check_inputs,
+                  report=report.section)

@@ -29,9 +29,10 @@ from neurocs import labels_h5
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
 from neurocs.errors import with_filename
-from neurocs.stage import DataReads, StageContext, StageSpec
+from neurocs.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
 from neurocs.splits import imageset_of
 from stage2_labels import quality as Q
+from stage2_labels import report
 from stage2_labels.render_labels import shard_file, shard_files, write_label_file
 
 __all__ = ["STAGE", "run", "stage1_key_of"]
@@ -161,6 +162,13 @@ def data_reads(cfg) -> DataReads:
     return DataReads(splits=tuple(dict.fromkeys(imageset_of(s, cfg.dataset) for s in cfg.stage2.splits)), frames=parts)
 
 
+def check_inputs(cfg, data: DataSource) -> list[str]:
+    """What stage 2 reads that is missing: the frames (with instance masks) and lists of the train split and
+    of every split it labels."""
+    splits = (cfg.dataset.train_split, *(imageset_of(s, cfg.dataset) for s in cfg.stage2.splits))
+    return kitti_root_problems(cfg, data, masks=True) + split_file_problems(data, splits)
+
+
 STAGE = StageSpec(name="stage2_labels", number=2, section="stage2", data_reads=data_reads,
                   inputs=lambda cfg: ("stage1_shape",) if cfg.stage2.label_source == "nerf" else (), run=run,
-                  title="NOCS pseudo labels (HDF5)", scale="shard")
+                  title="NOCS pseudo labels", scale="shard", check_inputs=check_inputs, report=report.section)

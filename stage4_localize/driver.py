@@ -52,9 +52,10 @@ from neurocs import viz
 from neurocs.dataset import KittiDataset
 from neurocs.seeds import crossfit_halves, stage4_solve_seed
 from neurocs.splits import read_holdout
-from neurocs.stage import PipelineError, StageContext, StageSpec
+from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec, kitti_root_problems, split_file_problems
 from stage4_localize import analysis as A
 from stage4_localize import localize as L
+from stage4_localize import report
 from stage4_localize import variants as V
 
 OTHER_CLASS = int(L.OTHER_CLASS)  # detections of another class: passed through untouched, not counted
@@ -790,7 +791,19 @@ def _shared_iou_scores(student, jacobian_map, preds, sd: SplitDetections, sol: L
     return out
 
 
+def check_inputs(cfg, data: DataSource) -> list[str]:
+    """What stage 4 reads that is missing: the frames and lists of the val split and of the splits it
+    localizes, and the base detector's results of those splits."""
+    bad = kitti_root_problems(cfg, data) + split_file_problems(data, (cfg.dataset.val_split, *cfg.stage4.splits))
+    for sp in cfg.stage4.splits:
+        d = Path(data.detections) / sp
+        if not d.is_dir():
+            bad.append(f"{d}: base-detector results not found (dataset.detections = {cfg.dataset.detections!r}; "
+                       f"expected <detections>/<split>/NNNNNN.txt)")
+    return bad
+
+
 STAGE = StageSpec(name="stage4_localize", number=4, section="stage4",
                   inputs=lambda cfg: ("stage3_student",) if cfg.stage4.nocs_source == "student" else (),
-                  run=run, title="localize: PnP from NOCS, score, scale fusion, KITTI results", scale="shard",
-                  reads_detections=True)
+                  run=run, title="localization (PnP, score, fusion)", scale="shard", reads_detections=True,
+                  check_inputs=check_inputs, report=report.section)

@@ -151,7 +151,8 @@ def test_synthetic_keys_ignore_an_explicit_detections_path(tmp_path):
 # ------------------------------------------------------------------------------------------ status and run
 
 def _stub_stages(calls):
-    """The registered stages' keys and data_reads, with a run that writes one small file."""
+    """The registered stages' keys and data_reads, with a run that writes one small file (and reads no input
+    path: no input check)."""
     def make(spec):
         def run(ctx):
             calls.append(spec.name)
@@ -160,7 +161,7 @@ def _stub_stages(calls):
             (ctx.work_dir / "sub").mkdir(exist_ok=True)
             (ctx.work_dir / "sub" / "model.pt").write_bytes(b"\x00" * 1000)
             return {}
-        return dataclasses.replace(spec, run=run)
+        return dataclasses.replace(spec, run=run, check_inputs=None)
     return {n: make(s) for n, s in discover_stages().items()}
 
 

@@ -15,7 +15,8 @@ import pytest
 from neurocs import viz
 from neurocs.config import load_config
 from neurocs.progress import LineProgress, progress_bar
-from neurocs.report import collect_variants, config_differences, headline, limit_sentence, write_report
+from neurocs.report import config_differences, write_report
+from stage4_localize.report import collect_variants, headline, limit_sentence
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
