@@ -25,7 +25,6 @@ from neurocs.cache import ArtifactRef, ArtifactStore
 from neurocs.collective import Shard
 from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
 from neurocs.fingerprint import data_fingerprints, detections_fingerprint
-from neurocs.pending_stage3 import complete as _complete_pending
 # the stage contract lives in the leaf module neurocs.stage; re-exported for callers of neurocs.pipeline
 from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
 
@@ -37,7 +36,7 @@ def discover_stages() -> dict[str, StageSpec]:
             spec = ep.load()
         except ImportError as e:
             raise PipelineError(f"stage {ep.name} cannot be loaded ({ep.value}): {e}") from e
-        out[spec.name] = _complete_pending(spec)   # until every stage carries its whole contract
+        out[spec.name] = spec
     return dict(sorted(out.items(), key=lambda kv: kv[1].number))
 
 

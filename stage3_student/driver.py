@@ -34,7 +34,8 @@ from neurocs.atomic import atomic_torch_save, atomic_write_text
 from neurocs.splits import HOLDOUT_FILE, holdout_text
 from neurocs.dataset import KittiDataset, crop_resize, crop_window
 from neurocs.labels_h5 import label_file_name
-from neurocs.stage import DataReads, StageContext, StageSpec
+from neurocs.stage import (DataReads, DataSource, StageContext, StageSpec, kitti_root_problems,
+                           split_file_problems)
 from neurocs.tb import open_board
 from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
@@ -43,6 +44,7 @@ from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, 
 from neurocs.hw import resolve_bf16
 
 from .model import Student, load_pretrained_backbone
+from . import report
 from .panels import write_student_panels
 
 __all__ = ["STAGE", "run", "train_student", "train_step", "evaluate_student", "exact_label_set", "TrainResult",
@@ -423,6 +425,15 @@ def run(ctx: StageContext) -> dict:
     return out
 
 
+def check_inputs(cfg, data: DataSource) -> list[str]:
+    """What stage 3 reads that is missing: the frames of the train and val splits, their lists and the
+    pretrained backbone weights (``stage3.pretrained``)."""
+    bad = kitti_root_problems(cfg, data) + split_file_problems(data, (cfg.dataset.train_split, cfg.dataset.val_split))
+    if cfg.stage3.pretrained and not Path(cfg.stage3.pretrained).is_file():
+        bad.append(f"{cfg.stage3.pretrained}: stage3.pretrained weights not found")
+    return bad
+
+
 def data_reads(cfg) -> DataReads:
     """What stage 3 reads of the data besides the label HDF5: the frames of the train and val splits
     (images; labels, calibration and masks counted too, so that a reader added later is covered) and the
@@ -432,5 +443,5 @@ def data_reads(cfg) -> DataReads:
 
 
 STAGE = StageSpec(name="stage3_student", number=3, section="stage3", inputs=lambda cfg: ("stage2_labels",), run=run,
-                  data_reads=data_reads,
-                  title="crop NOCS student (ResNet, mask / NOCS / uncertainty / IoU-score heads)", scale="ddp")
+                  data_reads=data_reads, check_inputs=check_inputs, report=report.section,
+                  title="crop NOCS student", scale="ddp")

@@ -1,45 +1,14 @@
-"""Stage 3's part of the stage contract, kept here until ``stage3_student`` carries it itself (issue 26).
+"""Stage 3's report section: what the student's artifact says (its manifest's metrics, ``metrics.jsonl``,
+its panels), placed in the run's report through ``STAGE.report``.
 
-Stages 1, 2 and 4 carry their title, input check and report section on their ``StageSpec``; stage 3's
-package was being changed elsewhere while the contract moved, so its three pieces wait here and
-:func:`complete` puts them on its spec when the stages are discovered. To finish the move:
-``git mv neurocs/pending_stage3.py stage3_student/report.py``, delete :func:`complete` and ``TITLE``,
-set ``title="crop NOCS student", check_inputs=check_inputs, report=section`` on ``stage3_student``'s
-``STAGE`` (``check_inputs`` beside its ``data_reads``), and drop the call in ``neurocs.pipeline.discover_stages``.
-
-Nothing here imports the stage: it reads what stage 3 publishes (``manifest.json``'s metrics,
-``metrics.jsonl``, its panels) and checks the paths it reads. It gives the later sections
-``figures["student_nocs_cm"]``: the median NOCS error (cm) of the student against the exact NOCS on val.
+It gives the later sections ``figures["student_nocs_cm"]``: the median NOCS error (cm) of the student against
+the exact NOCS on val.
 """
 from __future__ import annotations
 
-import dataclasses
-from pathlib import Path
-
 from neurocs.reporting import (ReportSection, SectionInput, add_pictures, artifact_link, figure_table, fmt,
                                learning_curves)
-from neurocs.stage import DataSource, StageSpec, kitti_root_problems, split_file_problems
-
-__all__ = ["complete", "check_inputs", "section"]
-
-NAME = "stage3_student"
-TITLE = "crop NOCS student"
-
-
-def complete(spec: StageSpec) -> StageSpec:
-    """Stage 3's spec with its title, input check and report section (any other spec as it is)."""
-    if spec.name != NAME or spec.report is not None:
-        return spec
-    return dataclasses.replace(spec, title=TITLE, check_inputs=check_inputs, report=section)
-
-
-def check_inputs(cfg, data: DataSource) -> list[str]:
-    """What stage 3 reads that is missing: the frames of the train and val splits, their lists and the
-    pretrained backbone weights (``stage3.pretrained``)."""
-    bad = kitti_root_problems(cfg, data) + split_file_problems(data, (cfg.dataset.train_split, cfg.dataset.val_split))
-    if cfg.stage3.pretrained and not Path(cfg.stage3.pretrained).is_file():
-        bad.append(f"{cfg.stage3.pretrained}: stage3.pretrained weights not found")
-    return bad
+__all__ = ["section"]
 
 
 def section(inp: SectionInput) -> ReportSection:
