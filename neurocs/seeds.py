@@ -7,10 +7,9 @@ independent of each other, of the number of processes and of the order in which 
 * :func:`rng` — a numpy Generator (``np.random.default_rng([seed, *purpose])`` is the same stream);
 * :func:`torch_seed` / :func:`torch_generator` — the first 63 bits of the sequence's state, for torch.
 
-Two torch seeds of stage 3 predate this module and are kept as they are, so the measured figures of the
-README stay reproducible bit for bit: :func:`stage3_pnp_seed` (the in-loop PnP's random proposals) and
-:func:`stage3_eval_pnp_seed` (validation). Move them onto :func:`torch_seed` together with a re-measured
-default run.
+Stage 3's streams (its initialization, the in-loop PnP's random proposals, validation) moved onto
+:func:`torch_seed` with the re-measured default of 2026-12-18; stage 4's solve seed still predates this
+module (:func:`stage4_solve_seed`, kept so that its figures stay reproducible bit for bit).
 """
 from __future__ import annotations
 
@@ -18,7 +17,7 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_pnp_seed", "stage3_eval_pnp_seed",
+__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_init_seed", "stage3_pnp_seed", "stage3_eval_pnp_seed",
            "stage4_solve_seed", "crossfit_halves"]
 
 
@@ -51,15 +50,20 @@ def torch_generator(seed: int, *purpose, device="cpu"):
     return torch.Generator(device=device).manual_seed(torch_seed(seed, *purpose))
 
 
+def stage3_init_seed(seed: int) -> int:
+    """The torch seed of the student's initialization (torch's global generator, set once before it is built)."""
+    return torch_seed(seed, "stage3", "init")
+
+
 def stage3_pnp_seed(seed: int, epoch: int, rank: int) -> int:
     """The torch seed of the stage-3 training PnP's proposals in ``epoch`` on ``rank`` (each rank solves
-    its own rows with a generator of its own). Kept from before this module (see the module docstring)."""
-    return int(seed) * 100003 + int(epoch) + 1_000_003 * int(rank)
+    its own rows with a generator of its own)."""
+    return torch_seed(seed, "stage3", "pnp", epoch, rank)
 
 
 def stage3_eval_pnp_seed(seed: int) -> int:
-    """The torch seed of the stage-3 validation PnP (kept; see the module docstring)."""
-    return int(seed) + 99
+    """The torch seed of the stage-3 validation PnP."""
+    return torch_seed(seed, "stage3", "eval_pnp")
 
 
 def stage4_solve_seed(seed: int, name: str) -> int:

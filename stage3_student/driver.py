@@ -259,7 +259,7 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     shard = shard if shard.group else C.Shard()
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
-    torch.manual_seed(seed)
+    torch.manual_seed(seeds.stage3_init_seed(seed))
     model = build_student(sec, device).to(device).to(memory_format=torch.channels_last)
     if shard.distributed and torch.device(device).type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
