@@ -286,7 +286,7 @@ def _stage4_lines(inp: SectionInput, variants: dict[str, dict[str, dict]]) -> li
     if an is not None or (s.path and any(s.path.glob("analysis/*.png"))):
         lines += ["### Error analysis", ""]
         if isinstance(an, dict):
-            lines += _analysis_tables(an)
+            lines += _analysis_tables(an) + _breakdown_tables(an)
             flat = [(k, v) for k, v in an.items() if isinstance(v, (str, int, float)) and not isinstance(v, bool)]
             if flat:
                 lines += ["| item | value |", "|---|---|"]
@@ -327,6 +327,37 @@ def _analysis_tables(an: dict) -> list[str]:
                 cells.append(ANALYSIS_COLUMNS[c][1].format(v) if isinstance(v, (int, float)) and
                              math.isfinite(float(v)) else "–")
             out.append(f"| `{n}` | " + " | ".join(cells) + " |")
+        out.append("")
+    return out
+
+
+BREAKDOWNS = (("by_distance", "distance"), ("by_occlusion", "occlusion"), ("by_truncation", "truncation"),
+              ("by_box_height", "box height"))
+
+
+def _breakdown_tables(an: dict, variant: str = "pnp") -> list[str]:
+    """Per split, where the student and its PnP fail: ``variant``'s pose errors and the student's NOCS
+    (``student_nocs``) per distance / occlusion / truncation / box-height bin of the matched cars."""
+    out = []
+    for split, sa in an.items():
+        if not isinstance(sa, dict):
+            continue
+        v = (sa.get("variants") or {}).get(variant)
+        st = sa.get("student_nocs")
+        if not isinstance(v, dict) or not isinstance(st, dict):
+            continue
+        out += [f"Where `{variant}` and the student fail, split `{split}` (matched cars; NOCS: median over "
+                "instances, cm):", "",
+                "| stratum | bin | cars | abs. depth err | abs. lateral m | yaw ° | flipped | 3D IoU ≥ 0.7 | "
+                "student NOCS cm | mask recall |", "|---|---|---|---|---|---|---|---|---|---|"]
+        f = lambda x, spec: spec.format(x) if isinstance(x, (int, float)) and math.isfinite(float(x)) else "–"  # noqa: E731
+        for key, title in BREAKDOWNS:
+            for b, e in (v.get(key) or {}).items():
+                n = (st.get(key) or {}).get(b) or {}
+                out.append(f"| {title} | {b} | {e.get('n', 0)} | {f(e.get('abs_depth_rel_median'), '{:.1%}')} | "
+                           f"{f(e.get('abs_lateral_m_median'), '{:.2f}')} | {f(e.get('yaw_err_deg_median'), '{:.1f}')} | "
+                           f"{f(e.get('flip_rate'), '{:.0%}')} | {f(e.get('iou3d_ge_0.7'), '{:.0%}')} | "
+                           f"{f(n.get('err_cm_median_of_instances'), '{:.1f}')} | {f(n.get('mask_recall'), '{:.2f}')} |")
         out.append("")
     return out
 

@@ -350,3 +350,17 @@ def test_headline_names_the_primary_and_puts_the_others_beside_it():
     assert fig["beside"] == {"pnp": 8.0, "pnp_fusion": 12.0, "base_student_score": 18.0}
     # the primary itself is never listed beside itself
     assert "beside" not in headline({"base": v(16.0), "pnp": v(8.0)}, "pnp", None, None)[1]
+
+
+def test_stage4_breakdown_table_rows_join_pose_errors_and_student_nocs():
+    from stage4_localize.report import _breakdown_tables
+    an = {"val": {"variants": {"pnp": {"by_distance": {"0-20m": {"n": 3, "abs_depth_rel_median": 0.05,
+                                                                   "abs_lateral_m_median": 0.2, "yaw_err_deg_median": 4.0,
+                                                                   "flip_rate": 0.0, "iou3d_ge_0.7": 1 / 3}},
+                                        "by_truncation": {">0.3": {"n": 0}}}},
+                  "student_nocs": {"by_distance": {"0-20m": {"err_cm_median_of_instances": 12.34, "mask_recall": 0.9}}}},
+          "note": "not a split"}
+    lines = _breakdown_tables(an)
+    assert "| distance | 0-20m | 3 | 5.0% | 0.20 | 4.0 | 0% | 33% | 12.3 | 0.90 |" in lines
+    assert "| truncation | >0.3 | 0 | – | – | – | – | – | – | – |" in lines
+    assert _breakdown_tables({"val": {"variants": {}}}) == []
