@@ -207,7 +207,8 @@ def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = ()) -> 
         lines += [f"## {world}", ""] + world_table(rs) + [""]
     for path, b in benches:
         if "candidates" in b:
-            lines += ["## The student's learning per CPU-second (levers)", ""] + student_bench_table(b, path) + [""]
+            lines += [f"## The student's learning per CPU-second (levers): `{Path(path).name}`", ""] \
+                + student_bench_table(b, path) + [""]
         else:
             lines += ["## The simulated base detector's error budget", ""] + budget_tables(b, path) + [""]
     return "\n".join(lines)

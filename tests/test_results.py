@@ -53,3 +53,16 @@ def test_readme_headline_block_is_replaced_from_the_runs(tmp_path):
     with pytest.raises(ValueError, match="no .*block to replace"):
         write_results([a], tmp_path / "R.md", readme=readme)
 
+
+
+def test_student_bench_table_one_row_per_candidate():
+    from neurocs.results import results_markdown
+    bench = {"run": "w0_s0", "budget_s": 287.0,
+             "environment": {"cpu": "Test CPU", "threads": 2, "matmul_gflops": 201.4, "alone": False, "shared": "helpers"},
+             "candidates": [{"name": "w32", "overrides": ["stage3.backbone_width=32"], "gflop_per_crop": 0.851,
+                             "crops_per_s_train": 66.04, "steps": 690, "train_seconds": 335.2, "nocs_err_cm_median": 16.549,
+                             "nocs_err_cm_p90": 84.66, "mask_iou": 0.7812, "few_points_frac": 0.0128, "score_spearman": None}]}
+    md = results_markdown([], [("runs/bench/student_r1.json", bench)])
+    assert "## The student's learning per CPU-second (levers): `student_r1.json`" in md
+    assert "| w32 | `stage3.backbone_width=32` | 0.85 | 66.0 | 690 | 335 | 16.55 | 84.7 | 0.781 | 1.3 % | – |" in md
+    assert "201 GFLOP/s (shared: helpers)" in md
