@@ -1,6 +1,6 @@
 """Benchmark of the batched 4-DoF PnP against OpenCV solvePnP (ITERATIVE, 6-DoF) in a per-object loop.
 
-Same correspondences for every solver: KITTI-like cars (neurocs.pnp.synthetic_problem), K = 1,024 points
+Same correspondences for every solver: KITTI-like cars (tests/pnp_fixtures.py synthetic_problem), K = 1,024 points
 per object, 1 px Gaussian noise, 10 % gross outliers (image points moved by 20-100 px). Instances/s
 (median of a few runs) and median pose errors (yaw rad, centre m) against the ground truth, for
 N = 1, 64, 1,024, 8,192 objects: robust initialization (64 proposals x 16 points x 5 LM steps, then 15
@@ -13,13 +13,18 @@ extrapolated per object. 2 threads.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from neurocs.pnp import solve_pnp_4dof, synthetic_problem
+from neurocs.pnp import solve_pnp_4dof
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from pnp_fixtures import synthetic_problem  # noqa: E402 -- the PnP test fixtures
 
 
 def _errors(yaw, t, pr, idx=slice(None)):

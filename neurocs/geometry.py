@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "wrap_angle", "yaw_to_rotation", "bottom_center_to_center", "center_to_bottom_center",
+    "wrap_angle", "yaw_to_rotation", "rotate_y_xz", "bottom_center_to_center", "center_to_bottom_center",
     "dims_hwl_to_lhw", "box_corners_obj", "boxes_to_corners_cam", "obj_to_cam", "cam_to_obj",
     "obj_to_nocs", "nocs_to_obj", "split_p2", "project_rect_to_image", "image_to_normalized",
     "velo_to_rect", "rect_to_velo", "ray_box_intersection_obj", "alpha_from_ry", "ry_from_alpha",
@@ -43,6 +43,13 @@ def yaw_to_rotation(ry):
     c, s = np.cos(ry), np.sin(ry)
     z, o = np.zeros_like(ry), np.ones_like(ry)
     return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def rotate_y_xz(c, s, x, z):
+    """``R_y`` of :func:`yaw_to_rotation` applied to points given by their x and z (y is unchanged), with
+    ``c, s = cos(ry), sin(ry)``: ``(c x + s z, c z - s x)``. Plain arithmetic, so numpy arrays, torch
+    tensors and numba kernels (:mod:`neurocs.pnp.kernels`, jitted inline) share this one definition."""
+    return c * x + s * z, c * z - s * x
 
 
 def bottom_center_to_center(loc, dims_hwl):

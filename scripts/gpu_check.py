@@ -162,8 +162,10 @@ def step_tiny(work: Path, log: Path) -> tuple[list[Row], dict]:
 
 
 PNP_CODE = r"""
-import json, time, numpy as np, torch
-from neurocs.pnp import solve_pnp_4dof, synthetic_problem
+import json, sys, time, numpy as np, torch
+sys.path.insert(0, "tests")                  # the PnP test fixtures (run with cwd = the repository)
+from neurocs.pnp import solve_pnp_4dof
+from pnp_fixtures import synthetic_problem
 out = {}
 for N in (1024, 8192):
     pr = synthetic_problem(N, 1024, seed=0, noise_px=1.0, outlier_frac=0.1)

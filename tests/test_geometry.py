@@ -17,6 +17,15 @@ def test_yaw_rotation_hand_case():
     assert np.allclose(Rs @ Rs.transpose(0, 2, 1), np.eye(3)) and np.allclose(np.linalg.det(Rs), 1)
 
 
+def test_rotate_y_xz_is_yaw_to_rotation_on_points():
+    # ry = pi/2: (x, z) = (1, 0) -> (0, -1), (0, 1) -> (1, 0), as the hand case above
+    assert np.allclose(g.rotate_y_xz(0.0, 1.0, np.array([1.0, 0.0]), np.array([0.0, 1.0])), [[0, 1], [-1, 0]])
+    ry, pts = RNG.uniform(-4, 4, 10), RNG.normal(size=(10, 3))
+    xr, zr = g.rotate_y_xz(np.cos(ry), np.sin(ry), pts[:, 0], pts[:, 2])
+    want = np.einsum("nij,nj->ni", g.yaw_to_rotation(ry), pts)
+    np.testing.assert_allclose(np.stack([xr, pts[:, 1], zr], -1), want, rtol=0, atol=1e-12)
+
+
 def test_bottom_center_round_trip():
     loc, dims = RNG.normal(size=(5, 3)), RNG.uniform(1, 4, (5, 3))
     c = g.bottom_center_to_center(loc, dims)

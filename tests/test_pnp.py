@@ -1,4 +1,4 @@
-"""Tests of the batched 4-DoF PnP (neurocs/pnp.py): hand-computed cases, round trips, outliers, the
+"""Tests of the batched 4-DoF PnP (neurocs/pnp/): hand-computed cases, round trips, outliers, the
 scipy reference, masks, covariance, float32, numba vs torch, CUDA."""
 import math
 
@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from neurocs import pnp
-from neurocs.pnp import (reprojection_residual, jacobian_wrt_t, solve_pnp_4dof, solve_pnp_reference,
-                         synthetic_problem)
+from neurocs.pnp import kernels, solver
+from neurocs.pnp import reprojection_residual, jacobian_wrt_t, solve_pnp_4dof, solve_pnp_reference
+from pnp_fixtures import synthetic_problem
 
 BACKENDS = ["torch", "numba"]
 
@@ -69,10 +70,10 @@ def test_normal_equations_match_autograd(delta):
     x, p, _, b = _tensors(pr)
     w = torch.rand(2, 30, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) + 0.5
     q = torch.cat([torch.as_tensor(pr.yaw)[:, None] + 0.05, torch.as_tensor(pr.t) + 0.2], -1)
-    cost, H, g = pnp._evaluate(x, p, w, b.expand(2, 3), q, delta, pnp.DEFAULT_EPS)
+    cost, H, g = solver._evaluate(x, p, w, b.expand(2, 3), q, delta, pnp.DEFAULT_EPS)
     for n in range(2):
         def huber_cost(qq):
-            return pnp._evaluate(x[n], p[n], w[n], b, qq, delta, pnp.DEFAULT_EPS, normal=False)
+            return solver._evaluate(x[n], p[n], w[n], b, qq, delta, pnp.DEFAULT_EPS, normal=False)
 
         def wres(qq):
             return w[n] * reprojection_residual(x[n:n + 1], qq[0:1], qq[None, 1:], b, p[n:n + 1])[0]
@@ -88,17 +89,17 @@ def test_normal_equations_match_autograd(delta):
         assert (e > delta).any() and (e < delta).any()   # both Huber branches were exercised
 
 
-@pytest.mark.skipif(not pnp._HAVE_NUMBA, reason="numba not installed")
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed")
 def test_numba_eval_matches_torch_eval():
     pr = synthetic_problem(4, 100, seed=5, noise_px=2.0, outlier_frac=0.3)
     x, p, _, b = _tensors(pr)
     w = torch.rand(4, 100, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     q = torch.cat([torch.as_tensor(pr.yaw)[:, None] - 0.2, torch.as_tensor(pr.t) * 1.1], -1)
-    cost, H, g = pnp._evaluate(x, p, w, b.expand(4, 3), q, 0.01, 1e-3)
+    cost, H, g = solver._evaluate(x, p, w, b.expand(4, 3), q, 0.01, 1e-3)
     for n in range(4):
         Hg = np.empty(14)
         xn, pn, wn = x[n].numpy(), p[n].numpy(), w[n].numpy()
-        c = pnp._nb_eval(*[np.ascontiguousarray(a) for a in (xn[:, 0], xn[:, 1], xn[:, 2], pn[:, 0], pn[:, 1],
+        c = kernels._nb_eval(*[np.ascontiguousarray(a) for a in (xn[:, 0], xn[:, 1], xn[:, 2], pn[:, 0], pn[:, 1],
                                                                wn[:, 0], wn[:, 1])], 100,
                          float(q[n, 0]), float(q[n, 1] + b[0]), float(q[n, 2] + b[1]), float(q[n, 3] + b[2]),
                          0.01, 1e-3, Hg)
@@ -170,7 +171,7 @@ def test_agrees_with_scipy_reference(backend):
     assert res.converged.all()
 
 
-@pytest.mark.skipif(not pnp._HAVE_NUMBA, reason="numba not installed")
+@pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed")
 def test_numba_and_torch_paths_agree_robust():
     N, K = 64, 200
     pr = synthetic_problem(N, K, seed=13, noise_px=1.0, outlier_frac=0.2)
@@ -205,9 +206,9 @@ def test_points_behind_camera_stay_finite(backend):
         assert torch.isfinite(f).all()
     # also the raw pieces at a pose with points behind the camera
     q = torch.cat([torch.as_tensor(pr.yaw)[:, None], torch.tensor([[0.0, 0.0, 0.5]]).double().expand(8, 3)], -1)
-    Xr, _, Zr = pnp._rotate_y(x, q[:, 0])
+    Xr, _, Zr = solver._rotate_y(x, q[:, 0])
     assert ((Zr + 0.5) <= 0).any()
-    cost, H, g = pnp._evaluate(x, p, w[..., None].expand(8, 64, 2), b.expand(8, 3), q, 0.01, pnp.DEFAULT_EPS)
+    cost, H, g = solver._evaluate(x, p, w[..., None].expand(8, 64, 2), b.expand(8, 3), q, 0.01, pnp.DEFAULT_EPS)
     assert torch.isfinite(cost).all() and torch.isfinite(H).all() and torch.isfinite(g).all()
     assert torch.isfinite(reprojection_residual(x, q[:, 0], q[:, 1:], b, p)).all()
     assert torch.isfinite(jacobian_wrt_t(x, q[:, 0], q[:, 1:], b)).all()
@@ -266,7 +267,7 @@ def test_covariance_matches_numeric_hessian():
     h = 1e-4
     for n in range(4):
         def f(qq):
-            return pnp._evaluate(x[n], p[n], w[n, :, None].expand(100, 2), b, qq, pnp.DEFAULT_HUBER_DELTA,
+            return solver._evaluate(x[n], p[n], w[n, :, None].expand(100, 2), b, qq, pnp.DEFAULT_HUBER_DELTA,
                                  pnp.DEFAULT_EPS, normal=False).item()
         Hn = np.zeros((4, 4))
         for i in range(4):
