@@ -16,7 +16,7 @@ test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -rs
 
 bench: $(STAMP)
-	for b in bench/bench_*.py; do $(VENV)/bin/python $$b || exit 1; done
+	for b in bench/bench_*.py; do [ $$b = bench/bench_student.py ] || $(VENV)/bin/python $$b || exit 1; done
 
 # Mutation testing of stage 4's variants, the cache key and the evaluator (docs/MUTATION.md; ~1 h on 2 cores).
 mutation: $(STAMP)

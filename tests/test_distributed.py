@@ -308,10 +308,10 @@ def _reference_per_shard_epoch(sec, labels, images, world_size: int, seed: int =
     rows, each row block through ShardLoss (its own BatchNorm statistics, its own PnP generator), the
     shares summed, one optimizer step. Returns (epoch means of the 5 terms, final state dict)."""
     from stage3_student.data import Batch, BatchLoader, CropParams
-    from stage3_student.driver import ShardLoss, build_student, lr_factor, pnp_options
-    torch.manual_seed(seed)
+    from stage3_student.driver import ShardLoss, build_student, lr_factor, make_optimizer, pnp_options
+    torch.manual_seed(seeds.stage3_init_seed(seed))
     model = build_student(sec).to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(model.parameters(), lr=sec.lr, weight_decay=sec.weight_decay)
+    opt = make_optimizer(model, sec)
     steps = max(1, len(labels) // sec.batch_size)
     loader = BatchLoader(images, labels, CropParams.from_config(sec, augment=True), sec.batch_size, seed=seed,
                          epoch=0, augment=True, drop_last=True, prefetch=0)

@@ -320,7 +320,8 @@ def untrained_stage4(tiny_run):
     shutil.rmtree(art, ignore_errors=True)
     shutil.rmtree(work, ignore_errors=True)           # (a reused NEUROCS_TINY_RUN folder)
     art.mkdir()
-    torch.manual_seed(cfg.run.seed)                      # as stage 3 does before building its model
+    from neurocs import seeds
+    torch.manual_seed(seeds.stage3_init_seed(cfg.run.seed))   # as stage 3 does before building its model
     torch.save(build_student(cfg.stage3, "cpu").checkpoint(), art / "model.pt")
     shutil.copy(_artifact(tmp, "stage3_student") / "holdout_frames.txt", art / "holdout_frames.txt")
     world = _world(tmp)
