@@ -47,7 +47,7 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from neurocs.atomic import atomic_path
-from neurocs.kitti import KittiFormatError, box_iou_2d
+from neurocs.kitti import KittiFormatError, box_iou_2d, match_boxes_greedy
 
 __all__ = ["read_kins_masks", "write_kins_json", "KINS_CATEGORIES", "KINS_NAME_TO_KITTI", "KinsAnnotation", "KinsIndex", "FrameMatch", "load_kins",
            "clear_cache", "rle_encode", "rle_decode", "decode_segmentation", "box_iou_2d", "match_frame",
@@ -328,7 +328,6 @@ def _index(path: Path, data: dict) -> KinsIndex:
 _CACHE: "OrderedDict[tuple, KinsIndex]" = OrderedDict()
 _LOCK = threading.Lock()
 _CACHE_SIZE = 2
-PARSES = {"count": 0}    # how many times a json was parsed in this process (tests check "once")
 
 
 def load_kins(path) -> KinsIndex:
@@ -345,7 +344,6 @@ def load_kins(path) -> KinsIndex:
             _CACHE.move_to_end(key)
             return _CACHE[key]
         idx = parse_kins(p)
-        PARSES["count"] += 1
         _CACHE[key] = idx
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
@@ -396,19 +394,10 @@ def match_frame(index: KinsIndex, fid: str, types, bboxes, min_iou: float = MIN_
             H, W = shape
             boxes = np.stack([np.clip(boxes[:, 0], 0, W), np.clip(boxes[:, 1], 0, H),
                               np.clip(boxes[:, 2], 0, W), np.clip(boxes[:, 3], 0, H)], 1)
-        iou = box_iou_2d(bboxes[rows], boxes)
-        used_l, used_a = set(), set()
-        for flat in np.argsort(-iou, axis=None, kind="stable"):
-            li, ai = np.unravel_index(flat, iou.shape)
-            if iou[li, ai] < min_iou:
-                break
-            if li in used_l or ai in used_a:
-                continue
-            used_l.add(li)
-            used_a.add(ai)
-            out[rows[li]] = cand[ai]
-        for li, r in enumerate(rows):
-            if out[r] is None:
+        for r, ai in zip(rows, match_boxes_greedy(bboxes[rows], boxes, min_iou)):
+            if ai >= 0:
+                out[r] = cand[ai]
+            else:
                 reason[r] = "low_iou"
     return FrameMatch(out, reason)
 

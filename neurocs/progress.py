@@ -107,9 +107,6 @@ class LineProgress:
         items = dict(ordered_dict or {}, **kwargs)
         self._postfix = ", ".join(f"{k}={v}" for k, v in items.items())
 
-    def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
-        self._postfix = str(s)
-
     def set_description(self, desc: str | None = None, refresh: bool = True) -> None:
         self.desc = desc or ""
 

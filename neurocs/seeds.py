@@ -7,19 +7,22 @@ independent of each other, of the number of processes and of the order in which 
 * :func:`rng` — a numpy Generator (``np.random.default_rng([seed, *purpose])`` is the same stream);
 * :func:`torch_seed` / :func:`torch_generator` — the first 63 bits of the sequence's state, for torch.
 
-Two torch seeds of stage 3 predate this module and are kept as they are, so the measured figures of the
-README stay reproducible bit for bit: :func:`stage3_pnp_seed` (the in-loop PnP's random proposals) and
-:func:`stage3_eval_pnp_seed` (validation). Move them onto :func:`torch_seed` together with a re-measured
-default run.
+Some torch seeds predate this module and are kept as they are, so the measured figures of the README stay
+reproducible bit for bit: :func:`stage1_seed` (stage 1's model initialization and its training generator),
+:func:`stage3_pnp_seed` (the in-loop PnP's random proposals), :func:`stage3_eval_pnp_seed` (validation) and
+:func:`stage4_solve_seed`. Move them onto :func:`torch_seed` together with a re-measured default run.
+:func:`torch_global_rng` seeds torch's global RNG for a block (initializers that draw from it), leaving the
+caller's state as it was.
 """
 from __future__ import annotations
 
 import hashlib
+from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_pnp_seed", "stage3_eval_pnp_seed",
-           "stage4_solve_seed", "crossfit_halves"]
+__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "torch_global_rng", "stage1_seed",
+           "stage3_pnp_seed", "stage3_eval_pnp_seed", "stage4_solve_seed", "crossfit_halves"]
 
 
 def _word(x) -> int:
@@ -49,6 +52,23 @@ def torch_seed(seed: int, *purpose) -> int:
 def torch_generator(seed: int, *purpose, device="cpu"):
     import torch
     return torch.Generator(device=device).manual_seed(torch_seed(seed, *purpose))
+
+
+@contextmanager
+def torch_global_rng(seed: int):
+    """torch's global RNG seeded with ``seed`` inside the block (for initializers that draw from it, such as
+    ``nn.Module`` constructors); the caller's RNG state is restored after it."""
+    import torch
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
+
+
+def stage1_seed(seed: int) -> int:
+    """The torch seed of stage 1's model initialization (:func:`torch_global_rng`) and of its training
+    generator (rays and instances drawn per step): ``run.seed`` itself. Kept from before this module (see
+    the module docstring)."""
+    return int(seed)
 
 
 def stage3_pnp_seed(seed: int, epoch: int, rank: int) -> int:

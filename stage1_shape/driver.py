@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from neurocs import collective as D
+from neurocs import seeds
 from neurocs.atomic import atomic_write_bytes
 from neurocs.config import to_plain
 from neurocs.dataset import KittiDataset
@@ -68,9 +69,8 @@ def model_kwargs_from_section(sec) -> dict:
 
 def build_model(sec, seed: int) -> ShapeModel:
     """The model of a Stage1Config, initialized from the global RNG forked and seeded with ``seed``
-    (the caller's global RNG state is left untouched)."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    (``neurocs.seeds.stage1_seed``; the caller's global RNG state is left untouched)."""
+    with seeds.torch_global_rng(seeds.stage1_seed(seed)):
         return build_shape_model(model_kwargs_from_section(sec))
 
 
@@ -306,8 +306,7 @@ def train(ctx: StageContext, bank: T.InstanceBank, tr: TrainingRun) -> tuple[Sha
     weights = section_loss_weights(sec)
     model = build_model(sec, seed).to(dev)
     opt = _make_optimizer(model, sec)
-    gen = torch.Generator(device=dev)
-    gen.manual_seed(seed)
+    gen = torch.Generator(device=dev).manual_seed(seeds.stage1_seed(seed))
     acc: dict = {"n": 0}
     resumed_from = tr.resume(lambda ck: _restore(ck, tr.checkpoint_path, model, opt, gen, acc, sec), map_location=dev)
     step = resumed_from or 0

@@ -2,10 +2,9 @@
 ``eval.json`` (the variants' AP and counts, :mod:`stage4_localize.variants`), ``analysis.json`` and its
 pictures (:mod:`stage4_localize.analysis`), the PR curves and the pictures of boxes.
 
-``eval.json`` is read in two shapes: ``{split: {variant: <AP table>}}`` and
-``{"variants": {variant: {"ap": <AP table>, "counts": {"pnp": n, "detector": n, "failed": {reason: n}},
-"description": str}}}`` (also per split: ``{split: {"variants": {...}}}``). An AP table is the
-evaluator's ``EvalResult.to_json()`` (``{"AP40": {"3d": {"easy": ..}, "bev": ..}, ...}``) or its AP40 part.
+``eval.json`` is what :func:`stage4_localize.driver.write_and_evaluate` writes: ``{split: {variant: the
+evaluator's EvalResult.to_json() ({"AP40": {"3d": {"easy": ..}, "bev": ..}, ...}) + "counts" ({"pnp": n,
+"detector": n, "detector_why": {reason: n}}) + "description" + "oracle"}}``.
 
 The headline sets NeurOCS against the base detector as a ratio, gives the oracle-NOCS bound and one
 computed sentence on what limits the gap; it reads the figures of stages 2 and 3's sections
@@ -18,29 +17,9 @@ from typing import Any
 
 from neurocs.reporting import ReportSection, SectionInput, add_pictures, artifact_link, fmt
 
-__all__ = ["section", "collect_variants", "headline", "limit_sentence", "variants_table", "VARIANT_TITLES"]
+__all__ = ["section", "collect_variants", "headline", "limit_sentence", "variants_table"]
 
-VARIANT_TITLES = {
-    "base": "base detector",
-    "pnp": "NeurOCS PnP only",
-    "pnp_fusion": "NeurOCS PnP + fusion",
-    "pnp_fusion_no_tta": "NeurOCS PnP + fusion, no flip TTA",
-    "pnp_fusion_no_score": "NeurOCS PnP + fusion, detector score only",
-    "oracle_pnp": "oracle NOCS PnP",
-    "oracle_pnp_fusion": "oracle NOCS PnP + fusion (bound)",
-}
 DIFFS = ("easy", "moderate", "hard")
-
-
-def _ap40(table: Any) -> dict:
-    """``{"3d": {"easy": .., ..}, "bev": {..}}`` from an AP table (EvalResult JSON or its AP40 part)."""
-    if not isinstance(table, dict):
-        return {}
-    if isinstance(table.get("AP40"), dict):
-        return table["AP40"]
-    if isinstance(table.get("ap40"), dict):
-        return table["ap40"]
-    return table if any(k in table for k in ("3d", "bev")) else {}
 
 
 def _ap(variant: dict, metric: str = "3d", diff: str = "moderate") -> float | None:
@@ -49,82 +28,32 @@ def _ap(variant: dict, metric: str = "3d", diff: str = "moderate") -> float | No
     return float(x) if isinstance(x, (int, float)) and math.isfinite(float(x)) else None
 
 
-def _legacy_counts(name: str, split_metrics: dict) -> dict | None:
-    """Counts from stage 4's metrics in the counts shape: ``<split>.counts.<variant>`` (``pnp``,
-    ``detector``, ``detector_why``) where present, else the student / oracle ``solve`` tallies."""
-    per = split_metrics.get("counts")
-    if isinstance(per, dict) and isinstance(per.get(name), dict) and "pnp" in per[name]:
-        c = per[name]
-        why = c.get("failed") if isinstance(c.get("failed"), dict) else c.get("detector_why")
-        return {"pnp": int(c["pnp"]), "detector": int(c.get("detector", 0)),
-                "failed": {k: int(v) for k, v in (why or {}).items() if isinstance(v, (int, float))}}
-    if name in ("pnp", "pnp_fusion", "pnp_fusion_no_score"):
-        solve = split_metrics.get("solve")
-    elif name in ("oracle_pnp", "oracle_pnp_fusion"):
-        solve = split_metrics.get("oracle_solve")
-    else:
+def _counts(c: Any) -> dict | None:
+    """A variant's counts as the report shows them: ``{"pnp", "detector", "failed": {reason: n}}``."""
+    if not isinstance(c, dict) or "pnp" not in c:
         return None
-    if not isinstance(solve, dict) or "solved" not in solve:
-        return None
-    failed = {k: int(v) for k, v in solve.items()
-              if k not in ("solved", "unsolved", "attempted", "solve_seconds", "detections_per_s", "mean_points",
-                           "fusion_k_median", "lm_hit_iteration_cap") and isinstance(v, (int, float)) and v}
-    return {"pnp": int(solve["solved"]), "detector": int(solve.get("unsolved", sum(failed.values()))),
-            "failed": failed}
+    why = c.get("detector_why") or {}
+    return {"pnp": int(c["pnp"]), "detector": int(c.get("detector", 0)),
+            "failed": {k: int(v) for k, v in why.items() if isinstance(v, (int, float))}}
 
 
-def collect_variants(eval_json: Any, stage4_metrics: dict | None = None, default_split: str = "val"
-                     ) -> dict[str, dict[str, dict]]:
-    """``{split: {variant: {"ap40": {...}, "counts": {...} | None, "description": str}}}`` from either
-    shape of eval.json (module docstring); unknown shapes give ``{}``. ``default_split`` names the split
-    of a top-level ``"variants"`` dict that does not say its split (``eval_json["split"]`` if present)."""
-    stage4_metrics = stage4_metrics or {}
+def collect_variants(eval_json: Any) -> dict[str, dict[str, dict]]:
+    """``{split: {variant: {"ap40": {...}, "counts": {...} | None, "description": str}}}`` from eval.json
+    (module docstring); what is not in that shape is left out (a variant without an AP40 table, a split
+    that is not a dict)."""
     out: dict[str, dict[str, dict]] = {}
     if not isinstance(eval_json, dict):
         return out
-
-    def split_metrics(split) -> dict:
-        sm = stage4_metrics.get(split)
-        return sm if isinstance(sm, dict) else {}
-
-    def new_shape(vs: dict, sm: dict) -> dict[str, dict]:
-        res = {}
-        for name, v in vs.items():
-            if not isinstance(v, dict):
-                continue
-            counts = v.get("counts") if isinstance(v.get("counts"), dict) else _legacy_counts(name, sm)
-            res[name] = {"ap40": _ap40(v.get("ap", v)), "counts": counts,
-                         "description": str(v.get("description") or VARIANT_TITLES.get(name, name))}
-        return res
-
-    if isinstance(eval_json.get("variants"), dict):
-        vs = eval_json["variants"]
-        if any(isinstance(v, dict) and ("ap" in v or _ap40(v)) for v in vs.values()):
-            split = str(eval_json.get("split") or default_split)
-            out[split] = new_shape(vs, split_metrics(split))
-        else:                                           # {"variants": {split: {variant: ...}}}
-            for split, sv in vs.items():
-                if isinstance(sv, dict):
-                    out[split] = new_shape(sv, split_metrics(split))
-        return {k: v for k, v in out.items() if v}
     for split, sv in eval_json.items():
         if not isinstance(sv, dict):
             continue
-        sm = split_metrics(split)
-        if isinstance(sv.get("variants"), dict):
-            out[split] = new_shape(sv["variants"], sm)
-            continue
         res = {}
         for name, table in sv.items():
-            ap = _ap40(table)
-            if ap:
-                own = table.get("counts") if isinstance(table, dict) else None
-                counts = (_legacy_counts(name, {"counts": {name: own}}) if isinstance(own, dict)
-                          else _legacy_counts(name, sm))
-                desc = table.get("description") if isinstance(table, dict) else None
-                oracle = " (oracle: uses ground truth)" if isinstance(table, dict) and table.get("oracle") else ""
-                res[name] = {"ap40": ap, "counts": counts,
-                             "description": (desc or VARIANT_TITLES.get(name, name)) + oracle}
+            ap = table.get("AP40") if isinstance(table, dict) else None
+            if isinstance(ap, dict) and ap:
+                oracle = " (oracle: uses ground truth)" if table.get("oracle") else ""
+                res[name] = {"ap40": ap, "counts": _counts(table.get("counts")),
+                             "description": (table.get("description") or name) + oracle}
         if res:
             out[split] = res
     return out
@@ -183,7 +112,7 @@ def limit_sentence(ap: dict[str, float | None], label_cm: float | None, student_
             parts.append(f"the {best} error limits it most: with the true {best} swapped in, NeurOCS reaches "
                          f"{swaps[best]:.2f} instead of {prim:.2f}" + (f" ({others})" if others else ""))
         else:
-            parts.append(f"no single swapped-in true value (" + ", ".join(f"{k}: {v:.2f}" for k, v in swaps.items())
+            parts.append("no single swapped-in true value (" + ", ".join(f"{k}: {v:.2f}" for k, v in swaps.items())
                          + f") lifts NeurOCS above {prim:.2f}: the errors compound")
     if orc is not None and base is not None and orc <= base:
         parts.append(f"even exact NOCS (oracle {orc:.2f}) does not beat the base detector ({base:.2f}), so the limit "
@@ -335,7 +264,7 @@ def section(inp: SectionInput) -> ReportSection:
     """The section (placed first: it holds the run's result) and the report's headline."""
     s, cfg = inp.stage, inp.cfg
     ev = s.json("eval.json")
-    variants = collect_variants(ev, s.metrics, (list(cfg.stage4.splits) or ["val"])[0])
+    variants = collect_variants(ev)
     out = ReportSection(_stage4_lines(inp, variants), lead=True,
                         summary={"variants": variants, "eval": ev, "analysis": s.json("analysis.json")})
     if variants:

@@ -49,3 +49,13 @@ def tiny_world(tmp_path_factory):
     cfg = SynthConfig(frames=6, workers=1, val_fraction=0.5, cars_min=4, cars_max=8)
     synth.generate_world(cfg, root, progress=False)
     return root
+
+
+@pytest.fixture
+def kins_parses(monkeypatch) -> list:
+    """The paths neurocs.kins parses during the test (its parse function wrapped: how the tests see that a
+    KINS json is parsed once per process)."""
+    from neurocs import kins
+    parsed, parse = [], kins.parse_kins
+    monkeypatch.setattr(kins, "parse_kins", lambda path: parsed.append(path) or parse(path))
+    return parsed

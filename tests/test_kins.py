@@ -109,18 +109,18 @@ def test_no_images_list_falls_back_to_image_id_with_a_warning(tmp_path):
     assert set(idx.frames) == {"000012"} and idx.image_ids_are_frames
 
 
-def test_parsed_once_and_again_when_rewritten(tmp_path):
+def test_parsed_once_and_again_when_rewritten(tmp_path, kins_parses):
     p = _write(tmp_path / "k.json", [_ann_2020(1, 101, 4, (10, 5, 30, 25), (10, 5, 20, 25))])
-    n0 = kins.PARSES["count"]
+    parsed = kins_parses
     L = _labels(["Car"], [[10, 5, 30, 25]])
     for _ in range(5):
         kins.read_kins_masks(p, 7, L, (H, W))
-    assert kins.PARSES["count"] == n0 + 1
+    assert len(parsed) == 1
     import os
     _write(tmp_path / "k.json", [_ann_2020(1, 101, 4, (10, 5, 30, 25), (10, 5, 12, 25))])
     os.utime(p, ns=(1, 1))                      # a different mtime: the cache key changes
     vis, _, _ = kins.read_kins_masks(p, 7, L, (H, W))
-    assert kins.PARSES["count"] == n0 + 2 and vis[0].sum() == 2 * 20
+    assert len(parsed) == 2 and vis[0].sum() == 2 * 20
 
 
 def test_plain_coco_segmentation_is_both_masks(tmp_path):

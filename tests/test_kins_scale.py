@@ -131,10 +131,10 @@ def _cfg(**kw) -> DatasetConfig:
 
 
 @pytest.mark.parametrize("generation", ["2019", "2020"])
-def test_scale_counts_exact_and_parsed_once(tmp_path, generation, monkeypatch):
+def test_scale_counts_exact_and_parsed_once(tmp_path, generation, monkeypatch, kins_parses):
     truth = make_kins_root(tmp_path, n_images=90, generation=generation, vertices=12)
     kins.clear_cache()
-    n0 = kins.PARSES["count"]
+    parsed = kins_parses
     ds = KittiDataset(tmp_path, "all", _cfg(), load_lidar=False)
     with pytest.warns(UserWarning, match=r"in frames the json does not list \(6 frames\)"):
         c = ds.check_masks()
@@ -160,7 +160,7 @@ def test_scale_counts_exact_and_parsed_once(tmp_path, generation, monkeypatch):
                     ys, xs = np.nonzero(v.visible)
                     assert xs.min() + v.window[0] >= x1 - 2 and xs.max() + v.window[0] <= (x1 + x2) / 2 + 7
     assert got > 20
-    assert kins.PARSES["count"] == n0 + 1
+    assert len(parsed) == 1
 
 
 @pytest.mark.filterwarnings("ignore:.*have a KINS mask")

@@ -1,4 +1,4 @@
-"""Issue 16: the run report (report.md + summary.json) of the tiny run, both shapes of stage 4's eval.json,
+"""Issue 16: the run report (report.md + summary.json) of the tiny run, stage 4's eval.json,
 the computed headline, TensorBoard event files of stages 1 and 3, titled panels, and progress lines for logs."""
 from __future__ import annotations
 
@@ -82,11 +82,7 @@ def test_tiny_headline_is_computed_from_eval_json(tiny_report):
     tmp, cfg, path, md, summary = tiny_report
     key = summary["stages"]["stage4_localize"]["key"]
     ev = json.loads((path.parent / "stage4_localize" / key / "eval.json").read_text())
-    if "variants" in ev:                      # the stage-4 rewrite's shape
-        vs = ev["variants"]
-        ap = lambda n: (vs[n]["ap"].get("AP40", vs[n]["ap"]))["3d"]["moderate"]  # noqa: E731
-    else:
-        ap = lambda n: ev["val"][n]["AP40"]["3d"]["moderate"]  # noqa: E731
+    ap = lambda n: ev["val"][n]["AP40"]["3d"]["moderate"]  # noqa: E731
     h = summary["headline"]
     prim, base, orc = h["variants"]["primary"], h["variants"]["base"], h["variants"]["oracle"]
     assert base == "base" and prim is not None and orc.startswith("oracle")
@@ -158,22 +154,24 @@ def _fake_run(tmp: Path, eval_json, analysis=None, pngs=()) -> tuple:
     return cfg, [rec]
 
 
-def test_new_eval_shape_renders_every_variant_counts_and_analysis(tmp_path):
-    ev = {"variants": {
-        "base": {"ap": _ap_table(10.0), "counts": {"pnp": 0, "detector": 40, "failed": {}},
-                 "description": "the detector's own boxes"},
-        "pnp_fusion": {"ap": _ap_table(15.0), "counts": {"pnp": 30, "detector": 10, "failed": {"few_points": 7,
-                                                                                             "not_converged": 3}},
-                       "description": "PnP + scale fusion"},
-        "weird_new_one": {"ap": _ap_table(12.0)["AP40"], "counts": {"pnp": 1, "detector": 39, "failed": {}},
-                          "description": "something the lead invented"},
-        "oracle_pnp_fusion": {"ap": _ap_table(30.0), "counts": {"pnp": 38, "detector": 2, "failed": {"no_match": 2}},
-                              "description": "exact NOCS"}}}
+def _table(m: float, pnp: int, detector: int, why: dict, description: str, oracle: bool = False) -> dict:
+    """One variant of eval.json as stage 4 writes it (stage4_localize.driver.write_and_evaluate)."""
+    return {**_ap_table(m), "counts": {"detections": pnp + detector, "pnp": pnp, "detector": detector,
+                                       "detector_why": why}, "description": description, "oracle": oracle}
+
+
+def test_eval_json_renders_every_variant_counts_and_analysis(tmp_path):
+    ev = {"val": {
+        "base": _table(10.0, 0, 40, {}, "the detector's own boxes"),
+        "pnp_fusion": _table(15.0, 30, 10, {"few_points": 7, "not_converged": 3}, "PnP + scale fusion"),
+        "weird_new_one": _table(12.0, 1, 39, {}, "something the lead invented"),
+        "oracle_pnp_fusion": _table(30.0, 38, 2, {"no_match": 2}, "exact NOCS", oracle=True)}}
     cfg, recs = _fake_run(tmp_path, ev, analysis={"limit": "Depth errors beyond 40 m dominate.", "n_bins": 4},
                           pngs=("a_depth.png", "b_yaw.png"))
     md = write_report(cfg, recs, measure_environment=False).read_text()
     assert "| `weird_new_one` | something the lead invented | 13.00 | 12.00 | 11.00 | 15.00 | 14.00 | 13.00 | 1 | 39 |" in md
     assert "| `pnp_fusion` | PnP + scale fusion | 16.00 | 15.00 | 14.00 |" in md and "few_points 7, not_converged 3" in md
+    assert "| `oracle_pnp_fusion` | exact NOCS (oracle: uses ground truth) |" in md
     assert "15.00 vs 10.00 AP40 3D Moderate, 1.50×" in md and "reach 30.00 (3.00× the detector)" in md
     assert "Depth errors beyond 40 m dominate." in md          # the error analysis's own sentence
     images, _ = _links(md)
@@ -182,20 +180,16 @@ def test_new_eval_shape_renders_every_variant_counts_and_analysis(tmp_path):
     assert "| n_bins | 4 |" in md
 
 
-def test_legacy_and_new_eval_shapes_give_the_same_variants():
-    legacy = {"val": {"base": _ap_table(10.0), "pnp": _ap_table(5.0)}}
-    metrics = {"val": {"solve": {"solved": 6, "unsolved": 4, "few_points": 3, "not_converged": 1, "no_match": 0,
-                                 "attempted": 8, "solve_seconds": 0.1}}}
-    a = collect_variants(legacy, metrics)
-    new = {"variants": {"base": {"ap": _ap_table(10.0), "description": "base detector"},
-                        "pnp": {"ap": _ap_table(5.0), "counts": {"pnp": 6, "detector": 4,
-                                                                 "failed": {"few_points": 3, "not_converged": 1}},
-                                "description": "NeurOCS PnP only"}}}
-    b = collect_variants(new, {}, default_split="val")
-    assert a == b
-    assert a["val"]["pnp"]["counts"] == {"pnp": 6, "detector": 4, "failed": {"few_points": 3, "not_converged": 1}}
-    per_split = collect_variants({"val": {"variants": new["variants"]}})
-    assert per_split == b
+def test_collect_variants_reads_what_stage4_writes():
+    ev = {"val": {"base": _table(10.0, 0, 10, {"variant_keeps_detector": 10}, "the detector's rows"),
+                  "pnp": {**_ap_table(5.0), "description": "PnP box"},            # no counts: None
+                  "not_a_variant": {"frames": 3}},                                 # no AP40 table: left out
+          "train": "garbage"}
+    v = collect_variants(ev)
+    assert list(v) == ["val"] and list(v["val"]) == ["base", "pnp"]
+    assert v["val"]["base"] == {"ap40": _ap_table(10.0)["AP40"], "description": "the detector's rows",
+                                "counts": {"pnp": 0, "detector": 10, "failed": {"variant_keeps_detector": 10}}}
+    assert v["val"]["pnp"]["counts"] is None and v["val"]["pnp"]["description"] == "PnP box"
 
 
 @pytest.mark.parametrize("ev", [{}, {"variants": {}}, {"variants": {"x": {}}}, {"val": {"base": {"AP40": {}}}},
@@ -233,15 +227,6 @@ def test_limit_sentence_names_the_limit_from_the_figures():
                         "(true yaw on `pnp`: 8.80 → 8.90, true score on `pnp_fusion`: 19.50 → 37.50)")
     s = limit_sentence(ap, None, None, None, swaps={"depth": 10.0, "yaw": 9.0})
     assert s.startswith("No single swapped-in true value (depth: 10.00, yaw: 9.00) lifts NeurOCS above 10.50")
-
-
-def test_counts_from_stage4_metrics_per_variant():
-    ev = {"val": {"pnp": _ap_table(5.0), "swap_true_depth": _ap_table(9.0)}}
-    m = {"val": {"counts": {"pnp": {"detections": 22, "detector": 2, "detector_why": {"few_points": 2}, "pnp": 20}},
-                 "solve": {"solved": 3, "unsolved": 19}}}
-    v = collect_variants(ev, m)["val"]
-    assert v["pnp"]["counts"] == {"pnp": 20, "detector": 2, "failed": {"few_points": 2}}   # not the solve tally
-    assert v["swap_true_depth"]["counts"] is None
 
 
 def test_config_differences_against_the_defaults(tmp_path):

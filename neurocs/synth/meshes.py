@@ -61,9 +61,6 @@ class Mesh:
             off += len(p.vertices)
         return Mesh(np.concatenate(v), np.concatenate(t).astype(np.int32), np.concatenate(m).astype(np.int8))
 
-    def transformed(self, R: np.ndarray, t: np.ndarray) -> "Mesh":
-        return Mesh(self.vertices @ np.asarray(R).T + t, self.triangles, self.material)
-
 
 @dataclass(frozen=True)
 class CarShape:
