@@ -8,17 +8,21 @@ independent of each other, of the number of processes and of the order in which 
 * :func:`torch_seed` / :func:`torch_generator` — the first 63 bits of the sequence's state, for torch.
 
 Stage 3's streams (its initialization, the in-loop PnP's random proposals, validation) moved onto
-:func:`torch_seed` with the re-measured default of 2026-12-18; stage 4's solve seed still predates this
-module (:func:`stage4_solve_seed`, kept so that its figures stay reproducible bit for bit).
+:func:`torch_seed` with the re-measured default of 2026-12-18. Two torch seeds predate this module and are
+kept as they are, so their stages' figures stay reproducible bit for bit: :func:`stage1_seed` (stage 1's
+model initialization and its training generator) and :func:`stage4_solve_seed`. Move them onto
+:func:`torch_seed` together with a re-measured default run. :func:`torch_global_rng` seeds torch's global
+RNG for a block (initializers that draw from it), leaving the caller's state as it was.
 """
 from __future__ import annotations
 
 import hashlib
+from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "stage3_init_seed", "stage3_pnp_seed", "stage3_eval_pnp_seed",
-           "stage4_solve_seed", "crossfit_halves"]
+__all__ = ["seed_sequence", "rng", "torch_seed", "torch_generator", "torch_global_rng", "stage1_seed",
+           "stage3_init_seed", "stage3_pnp_seed", "stage3_eval_pnp_seed", "stage4_solve_seed", "crossfit_halves"]
 
 
 def _word(x) -> int:
@@ -50,6 +54,23 @@ def torch_generator(seed: int, *purpose, device="cpu"):
     return torch.Generator(device=device).manual_seed(torch_seed(seed, *purpose))
 
 
+@contextmanager
+def torch_global_rng(seed: int):
+    """torch's global RNG seeded with ``seed`` inside the block (for initializers that draw from it, such as
+    ``nn.Module`` constructors); the caller's RNG state is restored after it."""
+    import torch
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
+
+
+def stage1_seed(seed: int) -> int:
+    """The torch seed of stage 1's model initialization (:func:`torch_global_rng`) and of its training
+    generator (rays and instances drawn per step): ``run.seed`` itself. Kept from before this module (see
+    the module docstring)."""
+    return int(seed)
+
+
 def stage3_init_seed(seed: int) -> int:
     """The torch seed of the student's initialization (torch's global generator, set once before it is built)."""
     return torch_seed(seed, "stage3", "init")
@@ -68,7 +89,7 @@ def stage3_eval_pnp_seed(seed: int) -> int:
 
 def stage4_solve_seed(seed: int, name: str) -> int:
     """The torch seed of stage 4's batched PnP proposals for one source of one split (``name`` e.g.
-    ``"val/student"``). Kept from before this module, like the stage-3 seeds (see the module docstring)."""
+    ``"val/student"``). Kept from before this module (see the module docstring)."""
     return int(seed) * 1_000_003 + sum((i + 1) * ord(c) for i, c in enumerate(name))
 
 
