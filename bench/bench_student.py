@@ -185,6 +185,9 @@ def run_candidate(name: str, sets: list[str], args, base_sets: list[str], train,
     return row
 
 
+DEFAULT_CELL = "(the config's default)"
+
+
 def write_outputs(out: Path, result: dict) -> None:
     from neurocs import viz
     import cv2
@@ -200,7 +203,7 @@ def write_outputs(out: Path, result: dict) -> None:
              "mask IoU | few points | score rho |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["candidates"]:
-        lines.append(f"| {r['name']} | {' '.join(r['overrides']) or '(default)'} | {r['gflop_per_crop']:.2f} | "
+        lines.append(f"| {r['name']} | {' '.join(r['overrides']) or DEFAULT_CELL} | {r['gflop_per_crop']:.2f} | "
                      f"{r['crops_per_s_train']:.1f} | {r['epochs']} ({r['steps']}) | {r['train_seconds']:.0f} | "
                      f"{r['validation_seconds']:.0f} | {r['nocs_err_cm_median']:.2f} | {r['nocs_err_cm_p90']:.1f} | "
                      f"{r['mask_iou']:.3f} | {100 * r['few_points_frac']:.1f} % | {r['score_spearman'] or float('nan'):.3f} |")

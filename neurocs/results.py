@@ -214,18 +214,22 @@ def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = ()) -> 
     return "\n".join(lines)
 
 
+DEFAULT_CELL = "(the config's default when benched)"
+
+
 def student_bench_table(bench: dict, path: str) -> list[str]:
     """One row per candidate of bench/bench_student.py's JSON: cost, throughput, val error at the budget."""
     env = bench["environment"]
     shared = "nothing else on the cores" if env.get("alone", True) else f"shared: {env.get('shared', 'yes')}"
     lines = [f"From `{path}` (`bench/bench_student.py`, run `{bench['run']}`): every candidate trained for "
-             f"{bench['budget_s']:.0f} s of float32 training (epochs set from its measured throughput) on "
+             f"a budget of {bench['budget_s']:.0f} s of float32 training (epochs set from its probed throughput unless it "
+             f"sets `stage3.epochs`; compare by the train-seconds column) on "
              f"{env['cpu']}, {env['threads']} threads, float32 matmul {env['matmul_gflops']:.0f} GFLOP/s ({shared}). "
              "Val split, GT boxes, exact NOCS, flip TTA; few points = crops with < 8 foreground pixels.", "",
              "| candidate | overrides | GFLOP/crop | crops/s | steps | train s | NOCS cm median | p90 | mask IoU | "
              "few points | score ρ |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in bench["candidates"]:
-        lines.append(f"| {r['name']} | {' '.join(f'`{o}`' for o in r['overrides']) or '(default)'} | "
+        lines.append(f"| {r['name']} | {' '.join(f'`{o}`' for o in r['overrides']) or DEFAULT_CELL} | "
                      f"{r['gflop_per_crop']:.2f} | {r['crops_per_s_train']:.1f} | {r['steps']} | {r['train_seconds']:.0f} | "
                      f"{r['nocs_err_cm_median']:.2f} | {r['nocs_err_cm_p90']:.1f} | {r['mask_iou']:.3f} | "
                      f"{100 * r['few_points_frac']:.1f} % | {_fmt(r.get('score_spearman'), 3)} |")
