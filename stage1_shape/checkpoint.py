@@ -38,6 +38,7 @@ def model_kwargs(model: ShapeModel) -> dict[str, Any]:
         "density_activation": model.density_activation, "mlp_layers": len(linears) - 1,
         "encoder_width": enc_w,
         **({"interp": model.interp} if hasattr(model, "interp") else {}),
+        **({"kernels": model.kernels} if hasattr(model, "kernels") else {}),
     }
 
 

@@ -62,7 +62,7 @@ def model_kwargs_from_section(sec) -> dict:
     return {"levels": list(sec.levels), "feat_dim": sec.feat_dim, "num_bases": sec.num_bases, "hidden": sec.hidden,
             "crop_size": sec.crop_size, "deform": sec.deform, "density_activation": sec.density_activation,
             "mlp_layers": sec.mlp_layers, "grid_init_std": sec.grid_init_std, "encoder_width": sec.encoder_width,
-            "interp": sec.interp}
+            "interp": sec.interp, "kernels": sec.kernels}
 
 
 def build_model(sec, seed: int) -> ShapeModel:

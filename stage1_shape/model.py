@@ -40,6 +40,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from stage1_shape import kernels as _kernels
+
 __all__ = [
     "Latents", "ShapeModel", "deform_grid", "trilinear_corners", "trilinear_interp", "trunc_exp",
     "marching_tetrahedra", "extract_mesh", "save_mesh_ply",
@@ -261,18 +263,24 @@ class ShapeModel(nn.Module):
     per grid family); num_bases: B (0 = canonical only; paper 64); hidden / mlp_layers: decoder MLPs;
     crop_size: expected encoder input S (any S >= 16 works; checked only for the channel count);
     deform: "form" or "mix" (same result, see module docstring); density_activation: "trunc_exp" or
-    "softplus"; grid_init_std: std of the initial grid features; interp: trilinear back-end,
-    "grid_sample" (channels-last, default, faster on CPU) or "gather".
+    "softplus"; grid_init_std: std of the initial grid features; interp: torch trilinear back-end,
+    "grid_sample" (channels-last, default) or "gather"; kernels: "auto" (the fused numba kernels of
+    :mod:`stage1_shape.kernels` for interpolation and one-hidden-layer decoders wherever they can run:
+    float32 CPU tensors; the torch forms elsewhere) or "torch" (always the torch forms, the reference).
     """
 
     def __init__(self, levels: Sequence[int] = (16, 32, 64), feat_dim: int = 4, num_bases: int = 16,
                  hidden: int = 64, crop_size: int = 64, deform: str = "form",
                  density_activation: str = "trunc_exp", mlp_layers: int = 1,
-                 grid_init_std: float = 0.1, encoder_width: int = 32, interp: str = "grid_sample"):
+                 grid_init_std: float = 0.1, encoder_width: int = 32, interp: str = "grid_sample",
+                 kernels: str = "auto"):
         super().__init__()
         if interp not in ("grid_sample", "gather"):
             raise ValueError(f"interp must be 'grid_sample' or 'gather', got {interp!r}")
+        if kernels not in ("auto", "torch"):
+            raise ValueError(f"kernels must be 'auto' or 'torch', got {kernels!r}")
         self.interp = interp
+        self.kernels = kernels
         if deform not in ("form", "mix"):
             raise ValueError(f"deform must be 'form' or 'mix', got {deform!r}")
         if density_activation not in ("trunc_exp", "softplus"):
@@ -340,17 +348,20 @@ class ShapeModel(nn.Module):
             all_upd, none_upd = bool(update_bases.all()), not bool(update_bases.any())
         else:
             all_upd, none_upd = True, False
+        fused = self._fused(pts)
+        interp = (lambda g, p, cr: _kernels.trilinear(g, p)) if fused else (  # noqa: E731
+            lambda g, p, cr: trilinear_interp(g, p, cr, self.interp))
         out = []
         for mu, phi, cr in zip(mus, bases, corners):
             G = mu.shape[1] // C
             if B == 0:
-                out.append(trilinear_interp(mu.view(1, G, C), pts, cr, self.interp))
+                out.append(interp(mu.view(1, G, C), pts, cr))
             elif self.deform == "form":
                 grid = deform_grid(mu, z / B, phi, None if all_upd else update_bases)  # [I, G*C]
-                out.append(trilinear_interp(grid.view(I, G, C), pts, cr, self.interp))
+                out.append(interp(grid.view(I, G, C), pts, cr))
             else:  # mix: interpolate [mu; phi_1..phi_B] as one shared grid of (B + 1) * C channels
                 stack = torch.cat([mu, phi], 0).view(B + 1, G, C).permute(1, 0, 2).reshape(1, G, (B + 1) * C)
-                f = trilinear_interp(stack, pts, cr, self.interp).view(I, pts.shape[1], B + 1, C)
+                f = interp(stack, pts, cr).view(I, pts.shape[1], B + 1, C)
                 f_mu, f_b = f[:, :, 0], f[:, :, 1:]                                    # [I,P,C], [I,P,B,C]
                 if not all_upd:
                     f_b = f_b.detach() if none_upd else torch.where(
@@ -358,15 +369,31 @@ class ShapeModel(nn.Module):
                 out.append(f_mu + torch.einsum("ipbc,ib->ipc", f_b, z) / B)
         return torch.cat(out, -1)
 
+    def _fused(self, t: Tensor) -> bool:
+        """Whether the fused kernels serve tensors like ``t`` (``kernels="auto"``, float32 on the CPU)."""
+        return self.kernels == "auto" and _kernels.available(t)
+
     def _corners(self, pts: Tensor) -> list:
         """Gather backend: corner indices / weights per level, shared by the shape and colour grids."""
-        if self.interp != "gather":
+        if self.interp != "gather" or self._fused(pts):
             return [None] * len(self.levels)
         return [trilinear_corners(pts, r) for r in self.levels]
 
+    def _fused_decoder(self, f_shape: Tensor) -> bool:
+        return self._fused(f_shape) and _kernels.fusable(self.density_mlp, self.color_mlp)
+
     def _sigma(self, f_shape: Tensor) -> Tensor:
+        if self._fused_decoder(f_shape):
+            return _kernels.density(f_shape, self.density_mlp, self.color_mlp, self.density_activation == "softplus")
         raw = self.density_mlp(f_shape)[..., 0]
         return trunc_exp(raw) if self.density_activation == "trunc_exp" else F.softplus(raw)
+
+    def _decode(self, f_shape: Tensor, f_color: Tensor) -> tuple[Tensor, Tensor]:
+        """(sigma, rgb) from the shape and colour features [..., D]."""
+        if self._fused_decoder(f_shape):
+            return _kernels.decode(f_shape, f_color, self.density_mlp, self.color_mlp,
+                                   self.density_activation == "softplus")
+        return self._sigma(f_shape), torch.sigmoid(self.color_mlp(torch.cat([f_color, f_shape], -1)))
 
     def _check(self, pts: Tensor, lat: Latents | None) -> Latents:
         if pts.dim() != 3 or pts.shape[-1] != 3:
@@ -386,9 +413,7 @@ class ShapeModel(nn.Module):
         corners = self._corners(pts_nocs)
         f_s = self._features(pts_nocs, lat.z_shape, self.shape_mu, self.shape_bases, update_bases, corners)
         f_c = self._features(pts_nocs, lat.z_color, self.color_mu, self.color_bases, update_bases, corners)
-        sigma = self._sigma(f_s)
-        rgb = torch.sigmoid(self.color_mlp(torch.cat([f_c, f_s], -1)))
-        return sigma, rgb
+        return self._decode(f_s, f_c)
 
     def density(self, pts_nocs: Tensor, lat: Latents | None, update_bases: Tensor | None = None) -> Tensor:
         """Density only (no colour grids touched): [I, P, 3] -> [I, P] in 1/metre."""

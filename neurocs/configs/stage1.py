@@ -16,7 +16,8 @@ class Stage1Config:
     encoder_width: int = 32  # channels of the first conv layer of the crop encoder
     density_activation: Literal["trunc_exp", "softplus"] = "trunc_exp"  # density activation of the decoder
     grid_init_std: float = 0.1  # std of the initial grid features
-    interp: Literal["grid_sample", "gather"] = "grid_sample"  # trilinear back-end of the grids (same result)
+    interp: Literal["grid_sample", "gather"] = "grid_sample"  # torch trilinear back-end of the grids (same result)
+    kernels: Literal["auto", "torch"] = "auto"  # auto: fused numba kernels (interpolation, decoders) on CPU, torch elsewhere; torch: always the torch forms
     deform: Literal["form", "mix"] = "form"  # form each instance's grid then interpolate, or mix interpolated basis features
     crop_size: int = 64  # encoder input size (object crop + mask, square, stretched)
     ray_max_side: int = 48  # ray grid per instance: the crop window at native resolution, at most this many pixels on its longer side
