@@ -36,7 +36,7 @@ except ImportError:  # pragma: no cover
     nb = None
     _HAVE_NUMBA = False
 
-__all__ = ["available", "trilinear", "decode", "density"]
+__all__ = ["available", "trilinear", "features", "decode", "density", "fusable"]
 
 _BLOCK = 256           # points per work item (forward) and per weight-gradient partial (decoder backward)
 _FM = {"reassoc", "contract"}
@@ -131,6 +131,76 @@ if _HAVE_NUMBA:
         """ggrid [1, N^3 C] (zeroed) += the sum over instances, serially (instance, then point order)."""
         for i in range(pts.shape[0]):
             _tri_scatter(ggrid[0], N, C, pts, gout, i)
+
+    @nb.njit(parallel=True, cache=True, error_model="numpy")
+    def _lev_fwd(grids, Ns, C, pts, out):
+        """grids: L flat grids [Ig, N_l^3 C]; pts [I, P, 3]; out [I, P, L C] (level l in columns l C ..)."""
+        I, P = pts.shape[0], pts.shape[1]
+        L = len(Ns)
+        nblk = (P + _BLOCK - 1) // _BLOCK
+        for item in nb.prange(I * nblk):
+            i = item // nblk
+            a = (item - i * nblk) * _BLOCK
+            b = min(a + _BLOCK, P)
+            for p in range(a, b):
+                px, py, pz = pts[i, p, 0], pts[i, p, 1], pts[i, p, 2]
+                for lv in range(L):
+                    N = Ns[lv]
+                    grid = grids[lv]
+                    g = grid[0] if grid.shape[0] == 1 else grid[i]
+                    sz, sy, sx = C, N * C, N * N * C
+                    x0, fx = _corner(px, N)
+                    y0, fy = _corner(py, N)
+                    z0, fz = _corner(pz, N)
+                    gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
+                    w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+                    w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+                    o = (x0 * sx + y0 * sy + z0 * sz)
+                    for c in range(C):
+                        k = o + c
+                        out[i, p, lv * C + c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
+                                                 + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
+                                                 + w7 * g[k + sx + sy + sz])
+
+    @nb.njit(cache=True, inline="always", error_model="numpy")
+    def _lev_scatter(ggrids, Ns, C, pts, gout, i, gi):
+        L = len(Ns)
+        for p in range(pts.shape[1]):
+            px, py, pz = pts[i, p, 0], pts[i, p, 1], pts[i, p, 2]
+            for lv in range(L):
+                N = Ns[lv]
+                g = ggrids[lv][gi]
+                sz, sy, sx = C, N * C, N * N * C
+                x0, fx = _corner(px, N)
+                y0, fy = _corner(py, N)
+                z0, fz = _corner(pz, N)
+                gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
+                w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+                w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+                o = (x0 * sx + y0 * sy + z0 * sz)
+                for c in range(C):
+                    k = o + c
+                    v = gout[i, p, lv * C + c]
+                    g[k] += w0 * v
+                    g[k + sz] += w1 * v
+                    g[k + sy] += w2 * v
+                    g[k + sy + sz] += w3 * v
+                    g[k + sx] += w4 * v
+                    g[k + sx + sz] += w5 * v
+                    g[k + sx + sy] += w6 * v
+                    g[k + sx + sy + sz] += w7 * v
+
+    @nb.njit(parallel=True, cache=True, error_model="numpy")
+    def _lev_bwd(ggrids, Ns, C, pts, gout):
+        """Per-instance grids: ggrids[l] [I, N_l^3 C] (zeroed) += transposed interpolation; one thread per instance."""
+        for i in nb.prange(pts.shape[0]):
+            _lev_scatter(ggrids, Ns, C, pts, gout, i, i)
+
+    @nb.njit(cache=True, error_model="numpy")
+    def _lev_bwd_shared(ggrids, Ns, C, pts, gout):
+        """Shared grids ([1, N_l^3 C]): every instance accumulated serially (instance, then point order)."""
+        for i in range(pts.shape[0]):
+            _lev_scatter(ggrids, Ns, C, pts, gout, i, 0)
 
     # ------------------------------------------------------------------------------------------------
     # decoder MLPs (one hidden layer each)
@@ -323,6 +393,44 @@ def trilinear(grid: Tensor, pts: Tensor) -> Tensor:
     if N ** 3 != G or pts.dim() != 3 or pts.shape[-1] != 3 or Ig not in (1, pts.shape[0]):
         raise ValueError(f"trilinear: grid {tuple(grid.shape)} and points {tuple(pts.shape)} do not fit")
     return _Trilinear.apply(grid, pts.to(grid.dtype), N)
+
+
+class _Levels(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pts, Ns, C, *grids):
+        I, P, _ = pts.shape
+        pts = pts.detach().contiguous()
+        out = torch.empty(I, P, len(grids) * C, dtype=grids[0].dtype)
+        _lev_fwd(tuple(_np(g).reshape(g.shape[0], -1) for g in grids), Ns, C, pts.numpy(), out.numpy())
+        ctx.save_for_backward(pts)
+        ctx.meta = (Ns, C, [tuple(g.shape) for g in grids])
+        return out
+
+    @staticmethod
+    def backward(ctx, gout):
+        (pts,) = ctx.saved_tensors
+        Ns, C, shapes = ctx.meta
+        gg = [torch.zeros(sh[0], N ** 3 * C, dtype=gout.dtype) for sh, N in zip(shapes, Ns)]
+        shared = shapes[0][0] == 1
+        (_lev_bwd_shared if shared else _lev_bwd)(tuple(g.numpy() for g in gg), Ns, C, pts.numpy(), _np(gout))
+        return (None, None, None, *(g.view(sh) for g, sh in zip(gg, shapes)))
+
+
+def features(grids, pts: Tensor) -> Tensor:
+    """All levels at once: grids L tensors [Ig, N_l^3, C] (Ig = I for every level, or 1 for every level),
+    pts [I, P, 3] -> [I, P, L * C] (level l in columns l C .. l C + C - 1): ``torch.cat`` of
+    :func:`trilinear` per level, without the per-level outputs."""
+    grids = list(grids)
+    Ig, _, C = grids[0].shape
+    Ns = []
+    for g in grids:
+        N = round(g.shape[1] ** (1.0 / 3.0))
+        if N ** 3 != g.shape[1] or g.shape[0] != Ig or g.shape[2] != C or g.dim() != 3:
+            raise ValueError(f"features: grids {[tuple(x.shape) for x in grids]} are not cubes of one batch and C")
+        Ns.append(N)
+    if pts.dim() != 3 or pts.shape[-1] != 3 or Ig not in (1, pts.shape[0]):
+        raise ValueError(f"features: points {tuple(pts.shape)} do not fit grids of batch {Ig}")
+    return _Levels.apply(pts.to(grids[0].dtype), tuple(Ns), int(C), *grids)
 
 
 def _mlp_weights(density_mlp, color_mlp):

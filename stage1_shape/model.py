@@ -351,6 +351,11 @@ class ShapeModel(nn.Module):
         fused = self._fused(pts)
         interp = (lambda g, p, cr: _kernels.trilinear(g, p)) if fused else (  # noqa: E731
             lambda g, p, cr: trilinear_interp(g, p, cr, self.interp))
+        if fused and (B == 0 or self.deform == "form"):   # every level in one kernel, straight into [I, P, L C]
+            grids = [mu.view(1, -1, C) if B == 0 else
+                     deform_grid(mu, z / B, phi, None if all_upd else update_bases).view(I, -1, C)
+                     for mu, phi in zip(mus, bases)]
+            return _kernels.features(grids, pts)
         out = []
         for mu, phi, cr in zip(mus, bases, corners):
             G = mu.shape[1] // C

@@ -185,3 +185,21 @@ def test_auto_falls_back_where_kernels_cannot_run():
     assert not K.available(pts.double()) and K.available(pts)
     with pytest.raises(ValueError, match="kernels"):
         ShapeModel(levels=(4,), kernels="cuda")
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_features_equal_per_level_trilinear(shared):
+    """features() (every level in one kernel) = torch.cat of trilinear() per level, values and gradients."""
+    gen = torch.Generator().manual_seed(8)
+    I, P, C = 3, 600, 4
+    Ig = 1 if shared else I
+    base = [torch.randn(Ig, N ** 3, C, generator=gen) for N in (2, 5, 8)]
+    pts = torch.rand(I, P, 3, generator=gen) * 1.2 - 0.6
+    gout = torch.randn(I, P, 3 * C, generator=gen)
+    a = [g.clone().requires_grad_(True) for g in base]
+    b = [g.clone().requires_grad_(True) for g in base]
+    fa = K.features(a, pts)
+    fb = torch.cat([K.trilinear(g, pts) for g in b], -1)
+    assert torch.equal(fa, fb)
+    for x, y in zip(torch.autograd.grad(fa, a, gout), torch.autograd.grad(fb, b, gout)):
+        assert torch.equal(x, y)
