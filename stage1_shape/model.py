@@ -239,7 +239,9 @@ class CropEncoder(nn.Module):
         if self.num_bases == 0:
             z = crops.new_zeros(crops.shape[0], 0)
             return z, z, z, z
-        h = self.head(self.features(crops)).view(-1, 4, self.num_bases)
+        # channels-last input: oneDNN's NHWC convolutions, 1.2x the NCHW ones forward + backward on CPU
+        # (bench/bench_stage1.py); the weights keep their layout
+        h = self.head(self.features(crops.contiguous(memory_format=torch.channels_last))).view(-1, 4, self.num_bases)
         return h[:, 0], h[:, 1], h[:, 2], h[:, 3]
 
 
