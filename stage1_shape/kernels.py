@@ -213,24 +213,35 @@ if _HAVE_NUMBA:
         return np.exp(min(raw, _T15))
 
     @nb.njit(cache=True, inline="always", fastmath=_FM, error_model="numpy")
-    def _hidden(x, y, W1T, b1, V1T, c1, h, g, with_color):
-        """Pre-activation hidden rows: h = W1 x + b1, g = V1 [y, x] + c1 (x = shape, y = colour feature)."""
+    def _density_hidden(x, W1T, b1, h):
+        """h = W1 x + b1 (pre-activation)."""
         H = b1.shape[0]
-        D = x.shape[0]
         for k in range(H):
             h[k] = b1[k]
-        for j in range(D):
+        for j in range(x.shape[0]):
             xj = x[j]
             for k in range(H):
                 h[k] += W1T[j, k] * xj
-        if with_color:
+
+    @nb.njit(cache=True, inline="always", fastmath=_FM, error_model="numpy")
+    def _color_hidden(x, y, V1T, c1, g):
+        """g = V1 [y, x] + c1 (pre-activation; x = shape, y = colour feature)."""
+        H = c1.shape[0]
+        D = x.shape[0]
+        for k in range(H):
+            g[k] = c1[k]
+        for j in range(D):
+            yj = y[j]
+            xj = x[j]
             for k in range(H):
-                g[k] = c1[k]
-            for j in range(D):
-                yj = y[j]
-                xj = x[j]
-                for k in range(H):
-                    g[k] += V1T[j, k] * yj + V1T[D + j, k] * xj
+                g[k] += V1T[j, k] * yj + V1T[D + j, k] * xj
+
+    @nb.njit(cache=True, inline="always", fastmath=_FM, error_model="numpy")
+    def _hidden(x, y, W1T, b1, V1T, c1, h, g, with_color):
+        """Pre-activation hidden rows: h = W1 x + b1, g = V1 [y, x] + c1 (x = shape, y = colour feature)."""
+        _density_hidden(x, W1T, b1, h)
+        if with_color:
+            _color_hidden(x, y, V1T, c1, g)
 
     @nb.njit(parallel=True, cache=True, fastmath=_FM, error_model="numpy")
     def _dec_fwd(fs, fc, W1T, b1, W2, b2, V1T, c1, V2, c2, softplus, with_color, sigma, rgb):
@@ -357,6 +368,110 @@ if _HAVE_NUMBA:
                 for o in range(3):
                     acc[o_v2 + o * H:o_v2 + (o + 1) * H] += v2[o]
                     acc[o_c2 + o] += c2a[o]
+
+
+    # ------------------------------------------------------------------------------------------------
+    # inference rendering: samples, interpolation, decoders and compositing of one ray in one loop
+    # ------------------------------------------------------------------------------------------------
+    @nb.njit(cache=True, inline="always", error_model="numpy")
+    def _gather(grids, Ns, C, i, px, py, pz, f):
+        """f[l C + c] = trilinear interpolation of level l of instance i's grids at (px, py, pz)."""
+        for lv in range(len(Ns)):
+            N = Ns[lv]
+            grid = grids[lv]
+            g = grid[0] if grid.shape[0] == 1 else grid[i]
+            sz, sy, sx = C, N * C, N * N * C
+            x0, fx = _corner(px, N)
+            y0, fy = _corner(py, N)
+            z0, fz = _corner(pz, N)
+            gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
+            w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+            w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+            o = (x0 * sx + y0 * sy + z0 * sz)
+            for c in range(C):
+                k = o + c
+                f[lv * C + c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
+                                 + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
+                                 + w7 * g[k + sx + sy + sz])
+
+    @nb.njit(parallel=True, cache=True, fastmath=_FM, error_model="numpy")
+    def _render(gs, gc, Ns, C, W1T, b1, W2, b2, V1T, c1, V2, c2, softplus, org, dirs, near, far, S, stop_excl,
+                color_min_w, out):
+        """Midpoint volume rendering of rays [I, R] (origins / dirs NOCS, near / far metres; far <= near is a
+        miss): out [I, R, 8] = NOCS (3), occupancy, colour over black (3), depth. A ray stops once
+        sum_k sigma_k delta_k > stop_excl (transmittance below exp(-stop_excl)); colour is evaluated only
+        at samples of weight > color_min_w (inf / -1: every sample, the torch path's sums)."""
+        I, R = org.shape[0], org.shape[1]
+        D = len(Ns) * C
+        H = b1.shape[0]
+        RB = 32
+        nrb = (R + RB - 1) // RB
+        for item in nb.prange(I * nrb):
+            i = item // nrb
+            a = (item - i * nrb) * RB
+            fs = np.empty(D, org.dtype)
+            fc = np.empty(D, org.dtype)
+            h = np.empty(H, org.dtype)
+            g = np.empty(H, org.dtype)
+            for r in range(a, min(a + RB, R)):
+                for q in range(8):
+                    out[i, r, q] = _Z
+                t0 = near[i, r]
+                width = (far[i, r] - t0) / np.float32(S)
+                if not width > _Z:
+                    continue
+                ox, oy, oz = org[i, r, 0], org[i, r, 1], org[i, r, 2]
+                dx, dy, dz = dirs[i, r, 0], dirs[i, r, 1], dirs[i, r, 2]
+                excl = _Z
+                m = _Z
+                nx = _Z
+                ny = _Z
+                nz = _Z
+                cr = _Z
+                cg = _Z
+                cb = _Z
+                dep = _Z
+                for k in range(S):
+                    t = t0 + (np.float32(k) + _HALF) * width
+                    px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+                    _gather(gs, Ns, C, i, px, py, pz, fs)
+                    _density_hidden(fs, W1T, b1, h)
+                    raw = b2[0]
+                    for j in range(H):
+                        raw += W2[0, j] * max(h[j], _Z)
+                    sd = _act(raw, softplus) * width
+                    w = np.exp(-excl) * (_ONE - np.exp(-sd))
+                    excl += sd
+                    m += w
+                    nx += w * px
+                    ny += w * py
+                    nz += w * pz
+                    dep += w * t
+                    if w > color_min_w:
+                        _gather(gc, Ns, C, i, px, py, pz, fc)
+                        _color_hidden(fs, fc, V1T, c1, g)
+                        for o in range(3):
+                            pre = c2[o]
+                            for j in range(H):
+                                pre += V2[o, j] * max(g[j], _Z)
+                            rgb = _ONE / (_ONE + np.exp(-pre))
+                            if o == 0:
+                                cr += w * rgb
+                            elif o == 1:
+                                cg += w * rgb
+                            else:
+                                cb += w * rgb
+                    if excl > stop_excl:
+                        break
+                inv = _ONE / max(m, np.float32(1e-6))
+                out[i, r, 0] = nx * inv
+                out[i, r, 1] = ny * inv
+                out[i, r, 2] = nz * inv
+                out[i, r, 3] = m
+                out[i, r, 4] = cr
+                out[i, r, 5] = cg
+                out[i, r, 6] = cb
+                out[i, r, 7] = dep
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -515,3 +630,29 @@ def density(f_shape: Tensor, density_mlp, color_mlp, softplus: bool) -> Tensor:
     (sigma,) = _Decode.apply(f_shape.reshape(-1, D), f_shape.reshape(-1, D), softplus, False,
                              *_mlp_weights(density_mlp, color_mlp))
     return sigma.view(lead)
+
+
+def render(grids_shape, grids_color, density_mlp, color_mlp, softplus: bool, origins: Tensor, dirs: Tensor,
+           near: Tensor, far: Tensor, n_samples: int, stop_transmittance: float = 0.0,
+           color_min_weight: float = -1.0) -> Tensor:
+    """Fused twin of ``render_instances(..., stratified=False)`` for inference (no gradients): the formed
+    grids per level (``[I or 1, N^3, C]``, shape and colour), the decoders, rays origins / dirs [I, R, 3]
+    NOCS with near / far [I, R] metres (far <= near: a miss, all zeros) -> [I, R, 8] (NOCS 3, occupancy,
+    colour over black 3, depth). Two optional shortcuts: a ray stops once its transmittance falls below
+    ``stop_transmittance`` (what the rest of the ray could still add is below it: occupancy, colour and
+    depth / t_far by at most that much), and colour is evaluated only at samples of weight above
+    ``color_min_weight`` (the colour loses at most n_samples times that). The defaults (0, -1) evaluate
+    every sample, as the torch path does."""
+    import math
+    gs = tuple(_np(g).reshape(g.shape[0], -1) for g in grids_shape)
+    gc = tuple(_np(g).reshape(g.shape[0], -1) for g in grids_color)
+    Ns = tuple(round(g.shape[1] ** (1.0 / 3.0)) for g in grids_shape)
+    C = int(grids_shape[0].shape[-1])
+    W1, b1, W2, b2, V1, c1, V2, c2 = (t.detach() for t in _mlp_weights(density_mlp, color_mlp))
+    I, R, _ = origins.shape
+    out = torch.empty(I, R, 8, dtype=torch.float32)
+    stop = math.inf if stop_transmittance <= 0.0 else -math.log(stop_transmittance)
+    _render(gs, gc, Ns, C, _np(W1.t()), _np(b1), _np(W2), _np(b2), _np(V1.t()), _np(c1), _np(V2), _np(c2),
+            bool(softplus), _np(origins), _np(dirs), _np(near), _np(far), int(n_samples), np.float32(stop),
+            np.float32(color_min_weight), out.numpy())
+    return out

@@ -429,6 +429,23 @@ class ShapeModel(nn.Module):
                              self._corners(pts_nocs))
         return self._sigma(f_s)
 
+    def formed_grids(self, lat: Latents | None, family: str = "shape") -> list[Tensor]:
+        """The grids the "form" strategy interpolates, per level: ``[I, N^3, C]`` (``mu + z @ phi / B`` by
+        :func:`deform_grid`), or the canonical ``[1, N^3, C]`` when B = 0 (any ``deform``: the grids are
+        the same function; the fused renderer reads them)."""
+        mus, bases = (self.shape_mu, self.shape_bases) if family == "shape" else (self.color_mu, self.color_bases)
+        C, B = self.feat_dim, self.num_bases
+        if B == 0 or lat is None:
+            if B == 0:
+                return [mu.view(1, -1, C) for mu in mus]
+            lat = Latents.canonical(1, B, mus[0].device, mus[0].dtype)
+        z = lat.z_shape if family == "shape" else lat.z_color
+        return [deform_grid(mu, z / B, phi).view(z.shape[0], -1, C) for mu, phi in zip(mus, bases)]
+
+    def fused_renderer(self, t: Tensor) -> bool:
+        """Whether :func:`stage1_shape.render.render_rays` can use the fused kernel for tensors like ``t``."""
+        return self._fused(t) and _kernels.fusable(self.density_mlp, self.color_mlp)
+
     def deformed_grid(self, lat: Latents, family: str = "shape") -> list[Tensor]:
         """The explicit deformed grids ``phi_mu + z @ phi / B`` per level: [I, N, N, N, C] each (tests,
         inspection)."""

@@ -29,8 +29,8 @@ from neurocs import geometry
 from neurocs.dataset import crop_pixel_centres
 
 __all__ = [
-    "CropRays", "RenderOutput", "crop_pixel_uv", "rays_for_crop", "ray_cube_intersection",
-    "sample_along_rays", "composite", "render_instances", "render_rays_reference",
+    "CropRays", "RenderOutput", "RenderMaps", "crop_pixel_uv", "rays_for_crop", "ray_cube_intersection",
+    "sample_along_rays", "composite", "render_instances", "render_rays", "render_rays_reference",
 ]
 
 
@@ -54,6 +54,15 @@ class RenderOutput:
 
     def __getitem__(self, idx) -> "RenderOutput":
         return RenderOutput(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+
+class RenderMaps(NamedTuple):
+    """What inference reads of a rendering (:func:`render_rays`); leading dims [...] = [I, R]."""
+    rgb: Tensor          # [..., 3] colour composited over black, sum_k w_k c_k
+    occupancy: Tensor    # [...] accumulated opacity
+    nocs: Tensor         # [..., 3] sum_k w_k x_k / max(m, 1e-6)
+    depth: Tensor        # [...] sum_k w_k t_k, metres
+    hit: Tensor          # [...] bool, the ray crosses the NOCS cube
 
 
 def crop_pixel_uv(crop_window, out_hw) -> np.ndarray:
@@ -171,6 +180,31 @@ def render_instances(model, lat, origins: Tensor, dirs: Tensor, n_samples: int =
     sigma = sigma.view(I, R, n_samples)
     rgb = rgb.view(I, R, n_samples, 3)
     return composite(sigma, rgb, pts, t, delta, hit, background)
+
+
+@torch.no_grad()
+def render_rays(model, lat, origins: Tensor, dirs: Tensor, n_samples: int, stop_transmittance: float = 0.0,
+                color_min_weight: float = -1.0) -> RenderMaps:
+    """Inference rendering (midpoint samples, no gradients) of R rays for each of I instances: origins,
+    dirs [I, R, 3] NOCS, lat with I rows (None = canonical) -> :class:`RenderMaps` [I, R].
+
+    Where the model's fused kernels serve (``ShapeModel.fused_renderer``: float32 on the CPU) one kernel
+    per ray does samples, interpolation, decoders and compositing (:func:`stage1_shape.kernels.render`,
+    no per-sample tensors), with two optional shortcuts: stop a ray once its transmittance is below
+    ``stop_transmittance`` and skip the colour of samples of weight at most ``color_min_weight`` (the
+    defaults evaluate everything: the same sums as ``render_instances(..., stratified=False)``, to float
+    rounding). Elsewhere it is ``render_instances(..., stratified=False)`` (no shortcuts)."""
+    if origins.dim() != 3 or origins.shape != dirs.shape or origins.shape[-1] != 3:
+        raise ValueError(f"origins / dirs must both be [I, R, 3], got {tuple(origins.shape)}, {tuple(dirs.shape)}")
+    if not model.fused_renderer(origins):
+        o = render_instances(model, lat, origins, dirs, n_samples=n_samples, stratified=False)
+        return RenderMaps(o.rgb, o.occupancy, o.nocs, o.depth, o.hit)
+    from stage1_shape import kernels
+    near, far, hit = ray_cube_intersection(origins, dirs)
+    out = kernels.render(model.formed_grids(lat, "shape"), model.formed_grids(lat, "color"), model.density_mlp,
+                         model.color_mlp, model.density_activation == "softplus", origins, dirs, near, far,
+                         n_samples, stop_transmittance, color_min_weight)
+    return RenderMaps(out[..., 4:7], out[..., 3], out[..., :3], out[..., 7], hit)
 
 
 @torch.no_grad()

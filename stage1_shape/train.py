@@ -44,8 +44,8 @@ from neurocs.dataset import InstanceView, crop_resize
 from stage1_shape import losses as L
 from stage1_shape.encoder_input import encoder_input
 from stage1_shape.model import Latents, ShapeModel
-from stage1_shape.render import (RenderOutput, composite, rays_for_crop, ray_cube_intersection, render_instances,
-                                 sample_along_rays)
+from stage1_shape.render import (RenderMaps, RenderOutput, composite, rays_for_crop, ray_cube_intersection,
+                                 render_instances, render_rays, sample_along_rays)
 
 __all__ = [
     "LOSS_NAMES", "LossWeights", "loss_weights", "ray_grid_hw", "crop_rays", "lidar_targets",
@@ -495,9 +495,10 @@ def training_step_shard(step: torch.nn.Module, core: ShardStep, bank: InstanceBa
 # ----------------------------------------------------------------------------------------------------
 @torch.no_grad()
 def render_full(model: ShapeModel, bank: InstanceBank, i: int, n_samples: int, chunk: int = 16384,
-                lat: Latents | None = None) -> RenderOutput:
-    """Render every ray pixel of instance i with the mean of q(z|I) (or ``lat``) and midpoint samples.
-    Returns RenderOutput with leading [P_i]."""
+                lat: Latents | None = None) -> RenderMaps:
+    """Render every ray pixel of instance i with the mean of q(z|I) (or ``lat``) and midpoint samples
+    (:func:`stage1_shape.render.render_rays`: the fused kernel on CPU, every sample evaluated). Returns
+    RenderMaps with leading [P_i]."""
     sl = bank.pixels(i)
     if lat is None:
         lat = model.encode(bank.crops[i:i + 1], sample=False)
@@ -506,8 +507,8 @@ def render_full(model: ShapeModel, bank: InstanceBank, i: int, n_samples: int, c
     for a in range(0, dirs.shape[0], chunk):
         d = dirs[a:a + chunk][None]
         o = bank.origin[i][None, None].expand_as(d)
-        outs.append(render_instances(model, lat, o, d, n_samples=n_samples, stratified=False)[0])
-    return RenderOutput(*(torch.cat([getattr(o, f.name) for o in outs], 0) for f in fields(RenderOutput)))
+        outs.append(RenderMaps(*(t[0] for t in render_rays(model, lat, o, d, n_samples))))
+    return RenderMaps(*(torch.cat(parts, 0) for parts in zip(*outs)))
 
 
 class EvalResult(NamedTuple):

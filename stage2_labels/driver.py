@@ -106,6 +106,7 @@ def _label_writer(ctx: StageContext):
                 encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,
                 batch_instances=sec.batch_instances, stage1_key=s1key, config_yaml=config_yaml,
                 compression_level=sec.compression_level, device=ctx.device, progress=ctx.progress,
+                stop_transmittance=sec.stop_transmittance, color_min_weight=sec.color_min_weight,
                 extra_attrs={"imageset": split, "data_identity": ctx.data.identity, "label_source": sec.label_source},
                 source=sec.label_source, **kw)
     return write

@@ -16,7 +16,12 @@ input (``stage1_shape.encoder_input.encoder_input``) over the window stage 1 was
 ``meta["box_enlarge"]``); samples are the bin midpoints (``stratified=False``), so labels are
 deterministic. Stored per pixel: the raw rendered NOCS ``sum_k w_k x_k / m``, the occupancy ``m`` and the
 colour composited over black ``sum_k w_k c_k`` (divide by ``m`` for the surface colour). Consumers use
-the occupancy (> 0.5) and the GT mask to decide where the NOCS is a label.
+the occupancy (> 0.5) and the GT mask to decide where the NOCS is a label. On the CPU one fused kernel
+renders each ray (``stage1_shape.render.render_rays``) and takes two shortcuts of stage 2's config: a ray
+stops once its transmittance is below ``stop_transmittance`` (1e-4: occupancy and colour lose at most
+that, the NOCS of a surface ~1e-4 / m, under the float16 the labels are stored in) and colour is
+evaluated only at samples of weight above ``color_min_weight`` (1e-5: the colour loses at most
+``n_samples`` times that, under uint8's 1/255); 0 and -1 evaluate every sample as the torch path does.
 
 Storage and resuming
 --------------------
@@ -56,13 +61,17 @@ class LabelMaps(NamedTuple):
 
 @torch.no_grad()
 def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.ndarray, map_size: int,
-                      n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
+                      n_samples: int, device="cpu", max_points: int = 1 << 20, stop_transmittance: float = 0.0,
+                      color_min_weight: float = -1.0) -> LabelMaps:
     """Render label maps for I instances in one batch (only the rays that hit the box are evaluated).
 
     model: stage-1 ShapeModel (eval mode); crops: [I, 4, C, C] encoder inputs; origins, dirs: [I, S*S, 3]
-    NOCS rays (:func:`stage1_shape.render.rays_for_crop`); the rays are rendered in chunks of at most ``max_points`` samples
-    (over all I instances). Latents are the posterior means."""
-    from stage1_shape.render import render_instances
+    NOCS rays (:func:`stage1_shape.render.rays_for_crop`). Latents are the posterior means. Where the
+    model's fused kernels serve (CPU) every ray is rendered by one kernel
+    (:func:`stage1_shape.render.render_rays`, with the two shortcuts ``stop_transmittance`` and
+    ``color_min_weight``); elsewhere the rays are rendered in chunks of at most ``max_points`` samples
+    (over all I instances) by ``render_instances`` (no shortcuts)."""
+    from stage1_shape.render import render_instances, render_rays
 
     I, R = origins.shape[:2]
     S = int(map_size)
@@ -75,6 +84,11 @@ def render_label_maps(model, crops: np.ndarray, origins: np.ndarray, dirs: np.nd
     lat = model.encode(torch.from_numpy(np.ascontiguousarray(crops, np.float32)).to(dev), sample=False)
     o = torch.from_numpy(np.ascontiguousarray(origins, np.float32)).to(dev)
     d = torch.from_numpy(np.ascontiguousarray(dirs, np.float32)).to(dev)
+    if model.fused_renderer(o):       # misses cost nothing there: no packing, no chunks
+        out = render_rays(model, lat, o, d, int(n_samples), stop_transmittance, color_min_weight)
+        return LabelMaps(np.ascontiguousarray(out.nocs.reshape(I, S, S, 3).numpy(), np.float32),
+                         np.clip(out.occupancy.reshape(I, S, S).numpy(), 0.0, 1.0),
+                         np.clip(out.rgb.reshape(I, S, S, 3).numpy(), 0.0, 1.0))
     # Rays that miss the cube render to exactly 0 (no samples count): render only the hits, packed to the
     # largest hit count of the batch (shorter rows are padded with their own misses), and scatter back.
     _, _, hit = ray_cube_intersection(o, d)                                    # [I, R]
@@ -137,9 +151,10 @@ def raw_label_maps(views: Sequence[InstanceView], map_size: int, source: str) ->
 
 
 def render_views(model, enc_views: Sequence[InstanceView], label_views: Sequence[InstanceView], map_size: int,
-                 crop_size: int, n_samples: int, device="cpu", max_points: int = 1 << 20) -> LabelMaps:
+                 crop_size: int, n_samples: int, device="cpu", max_points: int = 1 << 20,
+                 stop_transmittance: float = 0.0, color_min_weight: float = -1.0) -> LabelMaps:
     """Label maps of instances: encoder input from ``enc_views`` (stage-1 window), rays over the windows of
-    ``label_views`` (the same instances, stage-2 window)."""
+    ``label_views`` (the same instances, stage-2 window); the shortcuts as :func:`render_label_maps`."""
     from stage1_shape.encoder_input import encoder_input
 
     if len(enc_views) != len(label_views):
@@ -153,7 +168,8 @@ def render_views(model, enc_views: Sequence[InstanceView], label_views: Sequence
     # the crop-ray convention has one home: stage 1's renderer (stage 2 renders stage 1's model)
     rays = [rays_for_crop(v.P2, v.window, (S, S), v.center, v.ry, v.dims) for v in label_views]
     return render_label_maps(model, crops, np.stack([r.origins_nocs for r in rays]),
-                             np.stack([r.dirs_nocs for r in rays]), S, n_samples, device, max_points)
+                             np.stack([r.dirs_nocs for r in rays]), S, n_samples, device, max_points,
+                             stop_transmittance, color_min_weight)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -262,7 +278,8 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
                      batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
                      device="cpu", progress: bool = True, on_progress: Callable[[int], None] | None = None,
                      extra_attrs: dict | None = None, source: str = "nerf", shard: tuple[int, int] = (0, 1),
-                     merge_from: Sequence[Path] = ()) -> WriteStats:
+                     merge_from: Sequence[Path] = (), stop_transmittance: float = 0.0,
+                     color_min_weight: float = -1.0) -> WriteStats:
     """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
 
     source "nerf" renders the stage-1 ``model``; "lidar" / "completion" write the raw alternatives instead
@@ -273,6 +290,9 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     part (not marked complete; ``path`` should be :func:`shard_file`). merge_from: parts whose done batches
     are copied into this file before rendering what is still missing. Since the batches are fixed, a file
     merged from any number of parts holds exactly the arrays of an unsharded run.
+
+    stop_transmittance / color_min_weight: the fused CPU renderer's shortcuts (:func:`render_label_maps`;
+    the defaults evaluate every sample).
 
     on_progress(k) is called after the k-th batch of this call has been written and flagged done (the one
     test hook of docs/DESIGN.md §5: tests raise from it to simulate a kill)."""
@@ -319,7 +339,8 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
             enc_views = lab_views if encoder_enlarge == box_enlarge else [
                 instance_view(frames[refs[i][0]], refs[i][1], encoder_enlarge) for i in idx]
             if source == "nerf":
-                maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device)
+                maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device,
+                                    stop_transmittance=stop_transmittance, color_min_weight=color_min_weight)
             else:
                 maps = raw_label_maps(lab_views, S, source)
             _write_rows(f, slice(idx[0], idx[-1] + 1), lab_views, maps, S)

@@ -203,3 +203,68 @@ def test_features_equal_per_level_trilinear(shared):
     assert torch.equal(fa, fb)
     for x, y in zip(torch.autograd.grad(fa, a, gout), torch.autograd.grad(fb, b, gout)):
         assert torch.equal(x, y)
+
+
+def _render_case(seed=9, B=3, softplus=False):
+    from stage1_shape.render import ray_cube_intersection
+    torch.manual_seed(seed)
+    m = ShapeModel(levels=(4, 6, 8), feat_dim=4, num_bases=B, hidden=64, encoder_width=8, grid_init_std=0.5,
+                   density_activation="softplus" if softplus else "trunc_exp").eval()
+    with torch.no_grad():                      # a dense, partly opaque field: rays that end early exist
+        m.density_mlp[2].bias.fill_(2.0)
+    gen = torch.Generator().manual_seed(seed + 1)
+    I, R = 3, 257
+    o = torch.tensor([0.1, -0.2, -2.5]).expand(I, R, 3).contiguous()
+    tgt = torch.rand(I, R, 3, generator=gen) * 1.6 - 0.8                # some rays miss the cube
+    d = tgt - o
+    d = d / d.norm(dim=-1, keepdim=True) * 0.3
+    lat = m.encode(torch.rand(I, 4, 32, 32, generator=gen), sample=False) if B else None
+    assert bool((~ray_cube_intersection(o, d)[2]).any())
+    return m, lat, o, d
+
+
+@pytest.mark.parametrize("B,softplus", [(3, False), (0, False), (3, True)])
+def test_fused_render_matches_render_instances(B, softplus):
+    """render_rays (the fused per-ray kernel) = render_instances(stratified=False) of the torch forms, to
+    float32 rounding; with the shortcuts, within the bounds render_rays documents."""
+    from stage1_shape.render import render_instances, render_rays
+    m, lat, o, d = _render_case(B=B, softplus=softplus)
+    S = 48
+    with torch.no_grad():
+        assert m.fused_renderer(o)
+        fast = render_rays(m, lat, o, d, S)
+        m.kernels = "torch"
+        ref = render_instances(m, lat, o, d, n_samples=S, stratified=False)
+        m.kernels = "auto"
+        quick = render_rays(m, lat, o, d, S, stop_transmittance=1e-4, color_min_weight=1e-5)
+    assert bool((ref.occupancy > 0.99).any()) and bool((ref.occupancy < 0.01).any())
+    for name in ("occupancy", "rgb", "nocs", "depth"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        err = float((a - b).abs().max())
+        assert err < 2e-5 * max(1.0, float(b.abs().max())), f"{name}: max |diff| {err:.3g}"
+    assert torch.equal(fast.hit, ref.hit)
+    # shortcuts: occupancy and colour lose at most 1e-4 + S * 1e-5; depth at most 1e-4 * t_far (~8 m here)
+    from stage1_shape.render import ray_cube_intersection
+    t_far = float(ray_cube_intersection(o, d)[1].max())
+    assert float((quick.occupancy - ref.occupancy).abs().max()) < 1.1e-4
+    assert float((quick.rgb - ref.rgb).abs().max()) < 1e-4 + S * 1e-5
+    assert float((quick.depth - ref.depth).abs().max()) < 1.1e-4 * t_far
+    on = ref.occupancy > 0.5                    # the NOCS of a visible surface moves by ~1e-4 / m
+    assert float((quick.nocs - ref.nocs)[on].abs().max()) < 4e-4
+
+
+def test_fused_render_matches_the_per_ray_reference():
+    """Against the slow per-ray, per-sample Python loop of render.py (float64, midpoints)."""
+    from stage1_shape.render import render_rays, render_rays_reference
+    m, lat, o, d = _render_case(B=0)
+    S = 24
+    with torch.no_grad():
+        fast = render_rays(m, None, o[:1, :40], d[:1, :40], S)
+        md = ShapeModel(levels=(4, 6, 8), feat_dim=4, num_bases=0, hidden=64, encoder_width=8, kernels="torch").double()
+        md.load_state_dict(m.state_dict())
+        ref = render_rays_reference(lambda p: tuple(x[0] for x in md.query(p[None], None)), o[0, :40].double(),
+                                    d[0, :40].double(), S)
+    for name in ("occupancy", "rgb", "nocs", "depth"):
+        a, b = getattr(fast, name)[0].double(), getattr(ref, name)
+        err = float((a - b).abs().max())
+        assert err < 2e-5 * max(1.0, float(b.abs().max())), f"{name}: max |diff| {err:.3g}"

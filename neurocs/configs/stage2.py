@@ -12,6 +12,8 @@ class Stage2Config:
     map_size: int = 64  # label maps are rendered at map_size x map_size over the crop window (stretched, like the student crops)
     box_enlarge: float = 1.1  # crop window = the 2D box enlarged by this factor
     n_samples: int = 64  # samples per ray when rendering labels
+    stop_transmittance: float = 1e-4  # CPU fused renderer: a ray stops once its transmittance is below this (0 = never; occupancy / colour change by at most this)
+    color_min_weight: float = 1e-5  # CPU fused renderer: colour only at samples of weight above this (< 0 = every sample; colour changes by at most n_samples x this)
     batch_instances: int = 32  # instances rendered per batch
     compression_level: int = 4  # gzip level of the HDF5 datasets
     panels: int = 6  # instances drawn in the PNG quality panel
