@@ -129,14 +129,19 @@ def bench_old_new(gen, reps=5):
         sg, rgb = model._decode(fs, fcol)
         (sg.sum() + rgb.sum()).backward()
 
-    def enc(model):
-        la = model.encode(crops, sample=True, generator=gen)
-        (la.z_shape.sum() + la.z_color.sum()).backward()
-
-    for name, fn in (("features (one family: deform + interpolation)", feats), ("decoders (density + colour MLPs)", dec),
-                     ("encoder", enc)):
+    for name, fn in (("features (one family: deform + interpolation)", feats), ("decoders (density + colour MLPs)", dec)):
         t = _interleaved({k: (lambda m=m: fn(m)) for k, m in models.items()}, reps)
         print(f"  {name:46s} torch {t['torch'] * 1e3:7.1f} ms  fused {t['auto'] * 1e3:7.1f} ms  -> {t['torch'] / t['auto']:.2f}x")
+    enc = models["auto"].encoder
+
+    def enc_nchw():          # the previous release: NCHW input
+        enc.head(enc.features(crops)).sum().backward()
+
+    def enc_nhwc():          # this one: CropEncoder.forward makes the input channels-last
+        sum(x.sum() for x in enc(crops)).backward()
+    t = _interleaved({"nchw": enc_nchw, "nhwc": enc_nhwc}, reps)
+    print(f"  {'encoder (16 crops 64^2, fwd + bwd)':46s} NCHW  {t['nchw'] * 1e3:7.1f} ms  NHWC  {t['nhwc'] * 1e3:7.1f} ms  "
+          f"-> {t['nchw'] / t['nhwc']:.2f}x")
     for m in models.values():
         m.zero_grad(set_to_none=True)
 

@@ -4,9 +4,13 @@
 
 Uses a small synthetic world (generated once into --world, default /tmp/neurocs_bench_world) and a
 randomly initialised stage-1 ShapeModel with the default stage-1 architecture (or --model PATH, a
-stage-1 model.pt). Prints (1) the end-to-end write rate of ``write_label_file`` (frame loading, encoder,
-rendering, HDF5 writes) at the default map size / samples / batch, (2) the rendering part alone, and
-(3) random ``read_instance`` throughput of the written file (cold-ish: a fresh h5py handle).
+stage-1 model.pt: a trained density makes the early ray stop realistic). Prints (1) the end-to-end write
+rate of ``write_label_file`` (frame loading, encoder, rendering, HDF5 writes) at the default map size /
+samples / batch, the previous release's torch renderer (``kernels="torch"``) and the fused one (with the
+default shortcuts) side by side, (2) the rendering part alone, interleaved (A B C A B C ..., medians):
+torch, fused with every sample, fused with the shortcuts, their ratios, rendered pixels/s and samples/s
+against what the decoders' FLOPs allow at the float32 matmul rate measured in the same run, and (3)
+random ``read_instance`` throughput of the written file (cold-ish: a fresh h5py handle).
 """
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
-import statistics  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -30,6 +34,8 @@ from neurocs.configs.stage2 import Stage2Config  # noqa: E402
 from neurocs.configs.synth import SynthConfig  # noqa: E402
 from neurocs.dataset import KittiDataset  # noqa: E402
 from stage2_labels.render_labels import render_views, write_label_file  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))      # bench_stage1's timing helpers
 
 
 def world(path: Path, frames: int) -> Path:
@@ -74,31 +80,48 @@ def main():
     print(f"world {root}: {len(ds)} frames, {n} instances; map {args.map_size}^2, {args.n_samples} samples/ray, "
           f"batch {args.batch}, {torch.get_num_threads()} threads")
 
+    shortcuts = dict(stop_transmittance=s2.stop_transmittance, color_min_weight=s2.color_min_weight)
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "labels_train.h5"
-        with torch.inference_mode():
-            st = write_label_file(path, ds, model, split="train", map_size=args.map_size, box_enlarge=s2.box_enlarge,
-                                  encoder_enlarge=s2.box_enlarge, crop_size=crop, n_samples=args.n_samples,
-                                  batch_instances=args.batch, stage1_key="bench", config_yaml="bench\n",
-                                  compression_level=s2.compression_level, progress=False)
-        print(f"\n== write_label_file (load frames + encode + render + HDF5) ==\n"
-              f"  {st.num_instances} instances in {st.seconds:.2f} s: {st.num_instances / st.seconds:.1f} inst/s"
-              f"  ({st.num_instances * args.map_size ** 2 / st.seconds / 1e3:.1f} k rays/s); "
-              f"file {path.stat().st_size / 1e6:.2f} MB ({path.stat().st_size / max(n, 1) / 1e3:.1f} kB/inst)")
+        print("\n== write_label_file (load frames + encode + render + HDF5), previous release vs this one ==")
+        rates = {}
+        for name, kern, kw in (("torch (previous)", "torch", {}), ("fused + shortcuts", "auto", shortcuts)):
+            model.kernels = kern
+            path = Path(tmp) / f"labels_train_{kern}.h5"
+            with torch.inference_mode():
+                st = write_label_file(path, ds, model, split="train", map_size=args.map_size,
+                                      box_enlarge=s2.box_enlarge, encoder_enlarge=s2.box_enlarge, crop_size=crop,
+                                      n_samples=args.n_samples, batch_instances=args.batch, stage1_key="bench",
+                                      config_yaml="bench\n", compression_level=s2.compression_level, progress=False,
+                                      **kw)
+            rates[kern] = st.num_instances / st.seconds
+            print(f"  {name:18s} {st.num_instances} instances in {st.seconds:.2f} s: {rates[kern]:.1f} inst/s"
+                  f"  ({st.num_instances * args.map_size ** 2 / st.seconds / 1e3:.1f} k rendered pixels/s); "
+                  f"file {path.stat().st_size / 1e6:.2f} MB ({path.stat().st_size / max(n, 1) / 1e3:.1f} kB/inst)")
+        print(f"  -> new / old: {rates['auto'] / rates['torch']:.2f}x (one run each, not interleaved)")
 
-        # rendering alone, on one batch of views (median of 3)
+        # rendering alone, on one batch of views, interleaved
+        from bench_stage1 import _interleaved, matmul_rate
         fr = [ds.frame(fid) for fid in ds.frame_ids[:4]]
         views = [v for f in fr for v in ds.frame_instances(f, s2.box_enlarge)][: args.batch]
-        ts = []
-        with torch.inference_mode():
-            for _ in range(3):
-                t0 = time.perf_counter()
-                render_views(model, views, views, args.map_size, crop, args.n_samples)
-                ts.append(time.perf_counter() - t0)
-        t = statistics.median(ts)
-        print(f"== render_views alone, {len(views)} instances ==\n  {len(views) / t:.1f} inst/s "
-              f"({len(views) * args.map_size ** 2 / t / 1e3:.1f} k rays/s, "
-              f"{len(views) * args.map_size ** 2 * args.n_samples / t / 1e6:.2f} M samples/s)")
+
+        def rv(kern, kw):
+            model.kernels = kern
+            with torch.inference_mode():
+                render_views(model, views, views, args.map_size, crop, args.n_samples, **kw)
+        rate = matmul_rate()
+        t = _interleaved({"torch": lambda: rv("torch", {}), "fused": lambda: rv("auto", {}),
+                          "fused + shortcuts": lambda: rv("auto", shortcuts)}, 3)
+        model.kernels = "auto"
+        H, D = model.density_mlp[0].out_features, model.density_mlp[0].in_features
+        flop = 2 * (D * H + H + 2 * D * H + 3 * H)           # decoders' multiply-adds per sample (both MLPs)
+        px = len(views) * args.map_size ** 2
+        print(f"== render_views alone, {len(views)} instances x {args.map_size}^2 pixels x {args.n_samples} samples, "
+              f"interleaved x3 (float32 matmul {rate:.0f} GFLOP/s this run: {rate * 1e9 / flop / 1e6:.0f} M samples/s "
+              f"of decoder FLOPs) ==")
+        for k, v in t.items():
+            print(f"  {k:18s} {len(views) / v:6.1f} inst/s  {px / v / 1e3:7.1f} k pixels/s  "
+                  f"{px * args.n_samples / v / 1e6:6.2f} M samples/s (all samples counted)  "
+                  f"-> {t['torch'] / v:.2f}x the torch renderer")
 
         rng = np.random.default_rng(0)
         with labels_h5.open_label_file(path) as f:
