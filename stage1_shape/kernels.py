@@ -8,11 +8,14 @@ writes and re-reads ~19 MB per step (plus page faults for fresh allocations), an
 backward zero-fills and re-layouts its gradient -- while the FLOPs of a sample are a few thousand
 (``bench/bench_stage1.py`` prints both forms side by side).
 
-* :func:`trilinear` -- one autograd Function per grid: the 8 corner weights are computed in the kernel
-  (same formula as :func:`stage1_shape.model.trilinear_corners`), forward parallel over blocks of
-  points; backward scatters ``w * grad`` into a zeroed grid gradient, parallel over instances (each
-  instance's grid gradient is written by one thread, in point order: deterministic for any number of
-  threads); a grid shared by all instances (``Ig = 1``) is accumulated serially. No gradient to the points.
+* :func:`features` (every grid level at once; :func:`trilinear` is one level) -- the 8 corner weights
+  are computed in the kernel (same formula as :func:`stage1_shape.model.trilinear_corners`), forward
+  parallel over blocks of points straight into ``[I, P, L C]``; backward scatters ``w * grad`` into
+  zeroed grid gradients, parallel over instances (each instance's grid gradient is written by one
+  thread, in point order: deterministic for any number of threads); grids shared by all instances
+  (``Ig = 1``) are accumulated serially. No gradient to the points.
+* :func:`render` -- inference: one ray per loop (samples, interpolation, decoders, compositing), no
+  per-sample tensors; optional early stop and colour skipping (see its docstring).
 * :func:`decode` -- density ``act(W2 relu(W1 f_s + b1) + b2)`` and colour ``sigmoid(V2 relu(V1 [f_c, f_s]
   + c1) + c2)`` for one-hidden-layer MLPs (``mlp_layers = 1``) in one pass over the points: the hidden
   layers live in a per-thread scratch row, never in memory; backward recomputes them and accumulates the
@@ -71,113 +74,51 @@ if _HAVE_NUMBA:
             i0 = N - 2
         return i0, u - np.float32(i0)
 
-    @nb.njit(parallel=True, cache=True, error_model="numpy")
-    def _tri_fwd(grid, N, C, pts, out):
-        """grid [Ig, N^3 C] flat (x, y, z, c); pts [I, P, 3]; out [I, P, C]."""
-        I, P = pts.shape[0], pts.shape[1]
-        shared = grid.shape[0] == 1
-        nblk = (P + _BLOCK - 1) // _BLOCK
+    @nb.njit(cache=True, inline="always", error_model="numpy")
+    def _cell(px, py, pz, N, C):
+        """The cell of a point in a flat (x, y, z, c) grid of N^3 nodes: index of its lower corner's
+        channel 0, the strides of z, y, x, and the 8 corner weights w0 .. w7 (corner 4 dx + 2 dy + dz)."""
+        x0, fx = _corner(px, N)
+        y0, fy = _corner(py, N)
+        z0, fz = _corner(pz, N)
+        gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
         sz, sy, sx = C, N * C, N * N * C
-        for item in nb.prange(I * nblk):
-            i = item // nblk
-            a = (item - i * nblk) * _BLOCK
-            b = min(a + _BLOCK, P)
-            g = grid[0] if shared else grid[i]
-            for p in range(a, b):
-                x0, fx = _corner(pts[i, p, 0], N)
-                y0, fy = _corner(pts[i, p, 1], N)
-                z0, fz = _corner(pts[i, p, 2], N)
-                gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
-                w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-                w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
-                o = (x0 * sx + y0 * sy + z0 * sz)
-                for c in range(C):
-                    k = o + c
-                    out[i, p, c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
-                                    + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
-                                    + w7 * g[k + sx + sy + sz])
+        return (x0 * sx + y0 * sy + z0 * sz, sz, sy, sx, gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz,
+                fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz)
 
     @nb.njit(cache=True, inline="always", error_model="numpy")
-    def _tri_scatter(g, N, C, pts, gout, i):
-        sz, sy, sx = C, N * C, N * N * C
-        for p in range(pts.shape[1]):
-            x0, fx = _corner(pts[i, p, 0], N)
-            y0, fy = _corner(pts[i, p, 1], N)
-            z0, fz = _corner(pts[i, p, 2], N)
-            gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
-            w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-            w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
-            o = (x0 * sx + y0 * sy + z0 * sz)
+    def _gather(grids, Ns, C, i, px, py, pz, f):
+        """f[l C + c] = trilinear interpolation of level l of instance i's grids (or the shared grid) at
+        (px, py, pz)."""
+        for lv in range(len(Ns)):
+            grid = grids[lv]
+            g = grid[0] if grid.shape[0] == 1 else grid[i]
+            o, sz, sy, sx, w0, w1, w2, w3, w4, w5, w6, w7 = _cell(px, py, pz, Ns[lv], C)
             for c in range(C):
                 k = o + c
-                v = gout[i, p, c]
-                g[k] += w0 * v
-                g[k + sz] += w1 * v
-                g[k + sy] += w2 * v
-                g[k + sy + sz] += w3 * v
-                g[k + sx] += w4 * v
-                g[k + sx + sz] += w5 * v
-                g[k + sx + sy] += w6 * v
-                g[k + sx + sy + sz] += w7 * v
-
-    @nb.njit(parallel=True, cache=True, error_model="numpy")
-    def _tri_bwd(N, C, pts, gout, ggrid):
-        """ggrid [I, N^3 C] (zeroed) += the transposed interpolation of gout [I, P, C]; one thread per instance."""
-        for i in nb.prange(pts.shape[0]):
-            _tri_scatter(ggrid[i], N, C, pts, gout, i)
-
-    @nb.njit(cache=True, error_model="numpy")
-    def _tri_bwd_shared(N, C, pts, gout, ggrid):
-        """ggrid [1, N^3 C] (zeroed) += the sum over instances, serially (instance, then point order)."""
-        for i in range(pts.shape[0]):
-            _tri_scatter(ggrid[0], N, C, pts, gout, i)
+                f[lv * C + c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
+                                 + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
+                                 + w7 * g[k + sx + sy + sz])
 
     @nb.njit(parallel=True, cache=True, error_model="numpy")
     def _lev_fwd(grids, Ns, C, pts, out):
         """grids: L flat grids [Ig, N_l^3 C]; pts [I, P, 3]; out [I, P, L C] (level l in columns l C ..)."""
         I, P = pts.shape[0], pts.shape[1]
-        L = len(Ns)
         nblk = (P + _BLOCK - 1) // _BLOCK
         for item in nb.prange(I * nblk):
             i = item // nblk
             a = (item - i * nblk) * _BLOCK
-            b = min(a + _BLOCK, P)
-            for p in range(a, b):
-                px, py, pz = pts[i, p, 0], pts[i, p, 1], pts[i, p, 2]
-                for lv in range(L):
-                    N = Ns[lv]
-                    grid = grids[lv]
-                    g = grid[0] if grid.shape[0] == 1 else grid[i]
-                    sz, sy, sx = C, N * C, N * N * C
-                    x0, fx = _corner(px, N)
-                    y0, fy = _corner(py, N)
-                    z0, fz = _corner(pz, N)
-                    gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
-                    w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-                    w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
-                    o = (x0 * sx + y0 * sy + z0 * sz)
-                    for c in range(C):
-                        k = o + c
-                        out[i, p, lv * C + c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
-                                                 + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
-                                                 + w7 * g[k + sx + sy + sz])
+            for p in range(a, min(a + _BLOCK, P)):
+                _gather(grids, Ns, C, i, pts[i, p, 0], pts[i, p, 1], pts[i, p, 2], out[i, p])
 
     @nb.njit(cache=True, inline="always", error_model="numpy")
     def _lev_scatter(ggrids, Ns, C, pts, gout, i, gi):
-        L = len(Ns)
+        """ggrids[l][gi] += the transposed interpolation of gout[i] (instance i's points, in order)."""
         for p in range(pts.shape[1]):
             px, py, pz = pts[i, p, 0], pts[i, p, 1], pts[i, p, 2]
-            for lv in range(L):
-                N = Ns[lv]
+            for lv in range(len(Ns)):
                 g = ggrids[lv][gi]
-                sz, sy, sx = C, N * C, N * N * C
-                x0, fx = _corner(px, N)
-                y0, fy = _corner(py, N)
-                z0, fz = _corner(pz, N)
-                gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
-                w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-                w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
-                o = (x0 * sx + y0 * sy + z0 * sz)
+                o, sz, sy, sx, w0, w1, w2, w3, w4, w5, w6, w7 = _cell(px, py, pz, Ns[lv], C)
                 for c in range(C):
                     k = o + c
                     v = gout[i, p, lv * C + c]
@@ -373,27 +314,6 @@ if _HAVE_NUMBA:
     # ------------------------------------------------------------------------------------------------
     # inference rendering: samples, interpolation, decoders and compositing of one ray in one loop
     # ------------------------------------------------------------------------------------------------
-    @nb.njit(cache=True, inline="always", error_model="numpy")
-    def _gather(grids, Ns, C, i, px, py, pz, f):
-        """f[l C + c] = trilinear interpolation of level l of instance i's grids at (px, py, pz)."""
-        for lv in range(len(Ns)):
-            N = Ns[lv]
-            grid = grids[lv]
-            g = grid[0] if grid.shape[0] == 1 else grid[i]
-            sz, sy, sx = C, N * C, N * N * C
-            x0, fx = _corner(px, N)
-            y0, fy = _corner(py, N)
-            z0, fz = _corner(pz, N)
-            gx, gy, gz = _ONE - fx, _ONE - fy, _ONE - fz
-            w0, w1, w2, w3 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
-            w4, w5, w6, w7 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
-            o = (x0 * sx + y0 * sy + z0 * sz)
-            for c in range(C):
-                k = o + c
-                f[lv * C + c] = (w0 * g[k] + w1 * g[k + sz] + w2 * g[k + sy] + w3 * g[k + sy + sz]
-                                 + w4 * g[k + sx] + w5 * g[k + sx + sz] + w6 * g[k + sx + sy]
-                                 + w7 * g[k + sx + sy + sz])
-
     @nb.njit(parallel=True, cache=True, fastmath=_FM, error_model="numpy")
     def _render(gs, gc, Ns, C, W1T, b1, W2, b2, V1T, c1, V2, c2, softplus, org, dirs, near, far, S, stop_excl,
                 color_min_w, out):
@@ -477,39 +397,6 @@ if _HAVE_NUMBA:
 # ----------------------------------------------------------------------------------------------------
 # autograd wrappers
 # ----------------------------------------------------------------------------------------------------
-class _Trilinear(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, grid, pts, N):
-        Ig, _, C = grid.shape
-        I, P, _ = pts.shape
-        pts = pts.detach().contiguous()
-        out = torch.empty(I, P, C, dtype=grid.dtype)
-        _tri_fwd(_np(grid).reshape(Ig, -1), N, C, pts.numpy(), out.numpy())
-        ctx.save_for_backward(pts)
-        ctx.meta = (Ig, N, C)
-        return out
-
-    @staticmethod
-    def backward(ctx, gout):
-        if not ctx.needs_input_grad[0]:
-            return None, None, None
-        (pts,) = ctx.saved_tensors
-        Ig, N, C = ctx.meta
-        g = torch.zeros(Ig, N ** 3 * C, dtype=gout.dtype)
-        (_tri_bwd_shared if Ig == 1 else _tri_bwd)(N, C, pts.numpy(), _np(gout), g.numpy())
-        return g.view(Ig, N ** 3, C), None, None
-
-
-def trilinear(grid: Tensor, pts: Tensor) -> Tensor:
-    """Fused twin of :func:`stage1_shape.model.trilinear_interp`: grid [Ig, N^3, C] (Ig = I or 1, the
-    model's (x, y, z, c) order), pts [I, P, 3] NOCS -> [I, P, C]; gradient to the grid only."""
-    Ig, G, C = grid.shape
-    N = round(G ** (1.0 / 3.0))
-    if N ** 3 != G or pts.dim() != 3 or pts.shape[-1] != 3 or Ig not in (1, pts.shape[0]):
-        raise ValueError(f"trilinear: grid {tuple(grid.shape)} and points {tuple(pts.shape)} do not fit")
-    return _Trilinear.apply(grid, pts.to(grid.dtype), N)
-
-
 class _Levels(torch.autograd.Function):
     @staticmethod
     def forward(ctx, pts, Ns, C, *grids):
@@ -546,6 +433,13 @@ def features(grids, pts: Tensor) -> Tensor:
     if pts.dim() != 3 or pts.shape[-1] != 3 or Ig not in (1, pts.shape[0]):
         raise ValueError(f"features: points {tuple(pts.shape)} do not fit grids of batch {Ig}")
     return _Levels.apply(pts.to(grids[0].dtype), tuple(Ns), int(C), *grids)
+
+
+def trilinear(grid: Tensor, pts: Tensor) -> Tensor:
+    """Fused twin of :func:`stage1_shape.model.trilinear_interp`: grid [Ig, N^3, C] (Ig = I or 1, the
+    model's (x, y, z, c) order), pts [I, P, 3] NOCS -> [I, P, C]; gradient to the grid only (one level
+    of :func:`features`)."""
+    return features([grid], pts)
 
 
 def _mlp_weights(density_mlp, color_mlp):
