@@ -1,7 +1,8 @@
-"""Fused CPU kernels (numba) of stage 1's hot loops: trilinear interpolation and the decoder MLPs.
+"""Fused CPU kernels (numba) of stage 1's hot loops: trilinear interpolation, the decoder MLPs and the
+inference renderer.
 
 Twins of the torch reference in :mod:`stage1_shape.model` (``trilinear_interp(..., backend="gather" /
-"grid_sample")`` and ``ShapeModel``'s ``density_mlp`` / ``color_mlp``), tested against it in
+"grid_sample")``, ``ShapeModel``'s ``density_mlp`` / ``color_mlp`` and ``render_instances``), tested against it in
 ``tests/test_stage1_kernels.py`` (values and every gradient, float tolerance). Why: on a CPU the torch
 forms are bound by memory and allocations, not by arithmetic -- each op of an ``[N, 64]`` hidden layer
 writes and re-reads ~19 MB per step (plus page faults for fresh allocations), and ``grid_sample``'s
@@ -22,9 +23,9 @@ backward zero-fills and re-layouts its gradient -- while the FLOPs of a sample a
   weight gradients per fixed block of points, summed in block order (deterministic for any number of
   threads). Reassociation (``fastmath={"reassoc", "contract"}``) lets LLVM vectorize the 64-wide sums.
 
-Everything runs on float32 CPU tensors; :func:`available` says whether the
-kernels can serve a given tensor (numba importable, CPU). ``ShapeModel(kernels="auto")`` uses them
-there and the torch forms elsewhere (CUDA).
+Everything runs on float32 CPU tensors; :func:`available` says whether the kernels can serve a given
+tensor (numba importable, CPU, float32). ``ShapeModel(kernels="auto")`` uses them there and the torch
+forms elsewhere (CUDA, float64 tests).
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ except ImportError:  # pragma: no cover
     nb = None
     _HAVE_NUMBA = False
 
-__all__ = ["available", "trilinear", "features", "decode", "density", "fusable"]
+__all__ = ["available", "trilinear", "features", "decode", "density", "fusable", "render"]
 
 _BLOCK = 256           # points per work item (forward) and per weight-gradient partial (decoder backward)
 _FM = {"reassoc", "contract"}
@@ -533,8 +534,8 @@ def render(grids_shape, grids_color, density_mlp, color_mlp, softplus: bool, ori
     grids per level (``[I or 1, N^3, C]``, shape and colour), the decoders, rays origins / dirs [I, R, 3]
     NOCS with near / far [I, R] metres (far <= near: a miss, all zeros) -> [I, R, 8] (NOCS 3, occupancy,
     colour over black 3, depth). Two optional shortcuts: a ray stops once its transmittance falls below
-    ``stop_transmittance`` (what the rest of the ray could still add is below it: occupancy, colour and
-    depth / t_far by at most that much), and colour is evaluated only at samples of weight above
+    ``stop_transmittance`` (what the rest of the ray could still add is below it: occupancy and colour
+    change by at most that much, depth by at most that times the ray's far end), and colour is evaluated only at samples of weight above
     ``color_min_weight`` (the colour loses at most n_samples times that). The defaults (0, -1) evaluate
     every sample, as the torch path does."""
     import math
