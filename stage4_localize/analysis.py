@@ -1,15 +1,7 @@
 """Stage 4 error analysis: where the AP goes (pure functions; the driver writes ``analysis.json`` and PNGs).
 
-Every detection of a split is matched one-to-one to a GT row of the evaluated classes by 2D IoU
-(greedy, highest first, IoU >= MATCH_IOU; :func:`stage4_localize.localize.match_greedy`). For matched
-detections each variant's box is compared with its GT box:
-
-* ``depth_rel``  signed relative depth error of the box centre, ``(z - z_gt) / z_gt``
-* ``lateral``    signed lateral error of the box centre, ``x - x_gt`` (metres, camera frame)
-* ``yaw_err``    ``|wrap(yaw - yaw_gt)|`` in degrees; a *flip* is ``yaw_err > 90``
-* ``iou3d``      3D IoU with the GT box (KITTI convention, :func:`neurocs.iou.iou_3d`)
-
-summarized by GT distance (centre depth) and GT occlusion level. The student's NOCS (synthetic world only)
+Each variant's box errors against the GT box of its detection (:mod:`stage4_localize.matching`: relative
+depth, lateral, yaw, 3D IoU) are summarized by GT distance (centre depth) and GT occlusion level. The student's NOCS (synthetic world only)
 is compared with the exact NOCS at the crop's pixel centres (:func:`nocs_error_record`): error in cm
 (NOCS error times the GT size), silhouette edge against interior, the shrinkage of the predicted NOCS toward
 the centre (mean ``|o_hat|`` over mean ``|o|`` per axis: a shrunk NOCS map makes PnP put the car too close),
@@ -17,77 +9,16 @@ and a reliability table of the predicted Laplace scale against the real error.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs.iou import iou_3d
+from stage4_localize.calibration import DEPTH_BINS
+from stage4_localize.matching import GTMatch
 
-DEPTH_BINS = (0.0, 20.0, 40.0, np.inf)          # metres, GT centre depth
 OCCLUSION_LEVELS = (0, 1, 2)                     # KITTI occluded field (3 = unknown is folded into 2)
 EDGE_PX = 2.0                                    # crop pixels within this distance of the silhouette edge
 SIGMA_BINS = (0.0, 0.02, 0.04, 0.08, 0.16, np.inf)  # predicted Laplace scale (NOCS units) for reliability
-
-
-@dataclass
-class GTMatch:
-    """The GT box of every detection of a split (NaN / -1 where unmatched)."""
-    matched: np.ndarray    # [N] bool
-    center: np.ndarray     # [N, 3] GT box centre
-    dims: np.ndarray       # [N, 3] GT h w l
-    yaw: np.ndarray        # [N] GT ry
-    occluded: np.ndarray   # [N] int GT occlusion level (-1 unmatched)
-    row: np.ndarray        # [N] GT label row in its frame (-1 unmatched)
-
-    @property
-    def depth(self) -> np.ndarray:
-        return self.center[:, 2]
-
-
-def match_split(frame_of: np.ndarray, row_of: np.ndarray, frame_ids, det_boxes2d: dict, gt_labels: dict,
-                classes, min_iou: float) -> GTMatch:
-    """Greedy 2D-IoU matching per frame. det_boxes2d: frame id -> [D, 4] (row order); gt_labels: frame id ->
-    kitti.Labels. frame_of / row_of [N] locate each flat detection."""
-    from stage4_localize.localize import match_greedy
-    N = len(frame_of)
-    out = GTMatch(np.zeros(N, bool), np.full((N, 3), np.nan), np.full((N, 3), np.nan), np.full(N, np.nan),
-                  np.full(N, -1, np.int64), np.full(N, -1, np.int64))
-    for fi, fid in enumerate(frame_ids):
-        idx = np.flatnonzero(frame_of == fi)
-        gt = gt_labels.get(fid)
-        if len(idx) == 0 or gt is None or len(gt) == 0:
-            continue
-        rows = np.flatnonzero(np.isin(gt.type, classes))
-        m = match_greedy(np.asarray(det_boxes2d[fid])[row_of[idx]], gt.bbox[rows], min_iou)
-        ok = m >= 0
-        sel, g = idx[ok], rows[m[ok]]
-        out.matched[sel] = True
-        out.center[sel] = geo.bottom_center_to_center(gt.loc[g], gt.dims[g])
-        out.dims[sel] = gt.dims[g]
-        out.yaw[sel] = gt.ry[g]
-        out.occluded[sel] = np.minimum(gt.occluded[g].astype(np.int64), 2)
-        out.row[sel] = g
-    return out
-
-
-def box_errors(center: np.ndarray, dims: np.ndarray, yaw: np.ndarray, gt: GTMatch) -> dict[str, np.ndarray]:
-    """Per-detection errors of boxes [N] against their GT (NaN where unmatched or the box is not finite)."""
-    N = len(yaw)
-    m = gt.matched & np.isfinite(center).all(1) & np.isfinite(yaw) & np.isfinite(dims).all(1)
-    out = {k: np.full(N, np.nan) for k in ("depth_rel", "lateral", "yaw_err", "iou3d")}
-    if not m.any():
-        return out
-    c, g = center[m], gt.center[m]
-    out["depth_rel"][m] = (c[:, 2] - g[:, 2]) / g[:, 2]
-    out["lateral"][m] = c[:, 0] - g[:, 0]
-    out["yaw_err"][m] = np.degrees(np.abs(geo.wrap_angle(yaw[m] - gt.yaw[m])))
-    loc = geo.center_to_bottom_center(c, dims[m])
-    gloc = geo.center_to_bottom_center(g, gt.dims[m])
-    out["iou3d"][m] = np.array([iou_3d(loc[i][None], dims[m][i][None], [yaw[m][i]], gloc[i][None],
-                                       gt.dims[m][i][None], [gt.yaw[m][i]])[0, 0] for i in range(int(m.sum()))])
-    return out
 
 
 def _stats(e: dict[str, np.ndarray], sel: np.ndarray) -> dict:
@@ -116,96 +47,6 @@ def summarize_errors(e: dict[str, np.ndarray], gt: GTMatch) -> dict:
     for lev in OCCLUSION_LEVELS:
         out["by_occlusion"][str(lev)] = _stats(e, ok & (gt.occluded == lev))
     return out
-
-
-# ------------------------------------------------------------------------ hybrid: detector's expected IoU
-
-def detector_iou_profile(depth: np.ndarray, iou: np.ndarray, bins=DEPTH_BINS) -> dict:
-    """Mean 3D IoU of the detector's true positives per depth bin (the calibration of the hybrid rule):
-    depth [M] the detector's own depth d of matched detections, iou [M] their 3D IoU with GT.
-    Returns {"edges": [...], "mean_iou": [...], "n": [...]}; an empty bin takes the overall mean."""
-    depth, iou = np.asarray(depth, np.float64), np.asarray(iou, np.float64)
-    ok = np.isfinite(depth) & np.isfinite(iou)
-    overall = float(iou[ok].mean()) if ok.any() else 0.0
-    mean, n = [], []
-    for lo, hi in zip(bins[:-1], bins[1:]):
-        s = ok & (depth >= lo) & (depth < hi)
-        n.append(int(s.sum()))
-        mean.append(float(iou[s].mean()) if s.sum() >= 5 else overall)
-    return {"edges": [float(b) for b in bins], "mean_iou": mean, "n": n, "overall": overall}
-
-
-def expected_detector_iou(profile: dict, depth: np.ndarray) -> np.ndarray:
-    """The detector's expected IoU at its own depth d (a step function of the profile's bins)."""
-    edges = np.asarray(profile["edges"], np.float64)
-    k = np.clip(np.searchsorted(edges, np.asarray(depth, np.float64), side="right") - 1, 0, len(edges) - 2)
-    return np.asarray(profile["mean_iou"], np.float64)[k]
-
-
-# ------------------------------------------------------- pnp_fusion_ivw: calibrated error variances
-
-FUSION_PARAMS = ("depth_rel", "angle_x", "angle_y", "yaw")   # what pnp_fusion_ivw fuses, one variance each
-CHI2_1_MEDIAN = 0.454936423119572                          # median of a chi-square with 1 degree of freedom
-MIN_BIN = 10                                                # fewer calibration errors in a bin: the pooled value
-
-
-def viewing_angles(center: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[N, 2] tangents of camera 2's viewing ray to the box centres, ((x + b_x) / (z + b_z), (y + b_y) / (z + b_z))."""
-    c = np.asarray(center, np.float64) + np.asarray(b, np.float64)
-    return c[:, :2] / c[:, 2:3]
-
-
-def fusion_errors(center: np.ndarray, yaw: np.ndarray, b: np.ndarray, gt: GTMatch) -> dict[str, np.ndarray]:
-    """Signed per-detection errors of the parameters that pnp_fusion_ivw fuses (NaN where unmatched):
-    ``depth_rel`` (z - z_gt) / z_gt, ``angle_x`` / ``angle_y`` the viewing-ray tangents minus the GT's,
-    ``yaw`` wrap(yaw - yaw_gt) in radians."""
-    N = len(yaw)
-    out = {k: np.full(N, np.nan) for k in FUSION_PARAMS}
-    m = gt.matched & np.isfinite(center).all(1) & np.isfinite(yaw)
-    if not m.any():
-        return out
-    out["depth_rel"][m] = (center[m, 2] - gt.center[m, 2]) / gt.center[m, 2]
-    d = viewing_angles(center[m], b[m]) - viewing_angles(gt.center[m], b[m])
-    out["angle_x"][m], out["angle_y"][m] = d[:, 0], d[:, 1]
-    out["yaw"][m] = geo.wrap_angle(yaw[m] - gt.yaw[m])
-    return out
-
-
-def robust_mean_square(e: np.ndarray) -> float:
-    """median(e^2) / median(chi2_1): the mean square of a Gaussian error (bias included), robust to the
-    outliers (flips, wrong instances) a plain mean square would be dominated by. NaN if e is empty."""
-    e = np.asarray(e, np.float64)
-    e = e[np.isfinite(e)]
-    return float(np.median(e ** 2) / CHI2_1_MEDIAN) if len(e) else float("nan")
-
-
-def error_variance_profile(depth: np.ndarray, errors: dict[str, np.ndarray], bins=DEPTH_BINS,
-                           min_n: int = MIN_BIN) -> dict:
-    """Per fused parameter and depth bin (``depth``: the *detector's* depth of each calibration detection, the
-    quantity known at test time) the robust mean square of the errors; a bin with fewer than ``min_n``
-    errors takes the pooled value. {"edges", "n": [...], "variance": {param: [...]}, "pooled": {param: v}}."""
-    depth = np.asarray(depth, np.float64)
-    out = {"edges": [float(x) for x in bins], "n": [], "variance": {}, "pooled": {}}
-    for p in FUSION_PARAMS:
-        e = np.asarray(errors[p], np.float64)
-        ok = np.isfinite(e) & np.isfinite(depth)
-        pooled = robust_mean_square(e[ok])
-        out["pooled"][p] = pooled
-        vals, ns = [], []
-        for lo, hi in zip(bins[:-1], bins[1:]):
-            s = ok & (depth >= lo) & (depth < hi)
-            ns.append(int(s.sum()))
-            vals.append(robust_mean_square(e[s]) if s.sum() >= min_n else pooled)
-        out["variance"][p] = vals
-        out["n"] = ns
-    return out
-
-
-def variance_at(profile: dict, depth: np.ndarray) -> dict[str, np.ndarray]:
-    """Each fused parameter's calibrated variance at the detector's depth (a step function of the bins)."""
-    edges = np.asarray(profile["edges"], np.float64)
-    k = np.clip(np.searchsorted(edges, np.asarray(depth, np.float64), side="right") - 1, 0, len(edges) - 2)
-    return {p: np.asarray(profile["variance"][p], np.float64)[k] for p in FUSION_PARAMS}
 
 
 # ------------------------------------------------------------------------------- the student's NOCS

@@ -36,7 +36,7 @@ import numpy as np
 
 from neurocs import geometry as geo
 from stage4_localize import localize as L
-from stage4_localize.analysis import FUSION_PARAMS, viewing_angles
+from stage4_localize.calibration import FUSION_PARAMS, viewing_angles
 
 
 @dataclass
@@ -103,7 +103,7 @@ def ivw_fusion_variant(base: Base, pnp: Variant, var_det: dict, var_pnp: dict, c
                        gate: float = GATE_SIGMA) -> Variant:
     """``pnp_fusion_ivw``: per detection with a PnP box, each of depth, the two viewing-ray tangents and yaw
     is the inverse-variance weighted mean of the PnP's and the detector's value, ``w_pnp = v_det / (v_det +
-    v_pnp)``, with variances calibrated on held-out data (``var_*``: analysis.variance_at, [N] per parameter;
+    v_pnp)``, with variances calibrated on held-out data (``var_*``: calibration.variance_at, [N] per parameter;
     depth as relative error). Where the two differ by more than ``gate`` combined standard deviations (e.g.
     a flipped yaw) the parameter keeps the detector's value. Size: the detector's. Score: the PnP variant's."""
     own = pnp.own
@@ -175,7 +175,7 @@ def _along_ray(center: np.ndarray, b: np.ndarray, z_new: np.ndarray) -> np.ndarr
 
 def swap_variants(base: Base, pnp: Variant, fused: Variant, gt, true_iou_fused: np.ndarray) -> dict[str, Variant]:
     """Oracle swaps: the truth for one component at a time on detections matched to GT (``gt``:
-    analysis.GTMatch); unmatched detections keep the variant's own values."""
+    matching.GTMatch); unmatched detections keep the variant's own values."""
     m = gt.matched
     zt = np.where(m, gt.center[:, 2], np.nan)
     out = {}

@@ -119,3 +119,18 @@ def test_the_graph_sees_imports_inside_functions():
     assert "neurocs.cli" in g["neurocs.distributed"] and "neurocs.pipeline" in g["neurocs.cli"]
     assert "stage1_shape.render" in g["stage2_labels.render_labels"]          # imported inside a function
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_stage4_variants_depend_on_the_calibration_not_on_the_analysis():
+    """The variant definitions (mutation-tested on their own) reach neither the error analysis nor the
+    drivers' I/O, directly or through what they import."""
+    g = import_graph()
+    seen, todo = set(), ["stage4_localize.variants"]
+    while todo:
+        m = todo.pop()
+        for d in g.get(m, ()):
+            if d not in seen:
+                seen.add(d)
+                todo.append(d)
+    assert "stage4_localize.calibration" in seen
+    assert not seen & {"stage4_localize.analysis", "stage4_localize.sources", "stage4_localize.driver"}, sorted(seen)

@@ -14,6 +14,7 @@ from neurocs import viz
 from neurocs.pnp import reprojection_residual
 from stage4_localize import driver as D
 from stage4_localize import localize as L
+from stage4_localize import sources as S
 
 # KITTI's camera 2 (training frame 000000), as the synthetic world uses it
 P2 = np.array([[7.070493e+02, 0.0, 6.040814e+02, 4.575831e+01],
@@ -125,7 +126,7 @@ def test_oracle_frame_matching_and_no_match(hand_frame):
     det_boxes = np.stack([gt_boxes[1] + 3.0, [1000, 50, 1100, 120]])
     det = kitti.Labels.from_arrays(["Car", "Car"], [0, 0], [0, 0], [0, 0], det_boxes, [CAR_B[0], CAR_A[0]],
                                    [CAR_B[1], [5, 1.6, 30]], [0.0, 0.0], [0.9, 0.3])
-    corrs, pre = D.oracle_frame(fr, det, ("Car",))
+    corrs, pre = S.oracle_frame(fr, det, ("Car",))
     assert pre.tolist() == [L.SOLVED, L.NO_MATCH]
     assert len(corrs[0]) > 500 and len(corrs[1]) == 0
 
@@ -172,7 +173,7 @@ def test_student_crop_path_recovers_pose_with_exact_predictions(hand_frame):
     crops, windows = fake.make_crops(np.zeros((H_IMG, W_IMG, 3), np.uint8), bb)
     pred = fake.predict(crops, True)
     det = kitti.Labels.from_arrays(["Car"], [0], [0], [0], bb, [CAR_A[0]], [CAR_A[1]], [0.0], [0.9])
-    corrs = D.student_correspondences(pred, windows, det, K, 0.5)
+    corrs = S.student_correspondences(pred, windows, det, K, 0.5)
     assert len(corrs[0]) == (inst == 1).sum()
     sol = _solve(corrs)
     ctr = geo.bottom_center_to_center(CAR_A[1], CAR_A[0])
@@ -247,7 +248,7 @@ def test_result_files_columns_empty_frame_and_unsolved_keep_base(tmp_path):
     kitti.write_label(det_dir / "000001.txt", kitti.Labels(), with_score=True)
     calibs = {f: P2 for f in ("000000", "000001", "000002")}
     with pytest.warns(UserWarning, match="1 of 3 frames have no result file"):
-        sd = D.read_detections(det_dir, ["000000", "000001", "000002"], ("Car",), calibs)
+        sd = S.read_detections(det_dir, ["000000", "000001", "000002"], ("Car",), calibs)
     assert len(sd.frame_of) == 3
     status = np.array([L.SOLVED, L.FEW_POINTS, L.SOLVED])
     yaw = np.array([1.0, np.nan, -2.0])
@@ -534,10 +535,10 @@ def test_pnp_calibration_needs_held_out_frames_of_the_train_split(tiny_world, tm
                             key="k", device="cpu", progress=False)
     (art / "holdout_frames.txt").write_text("")
     with pytest.warns(UserWarning, match="pnp_fusion_ivw disabled"):
-        assert D._setup(ctx())["pnp_calibration"] is None
+        assert D.make_setup(ctx()).pnp_calibration is None
     with pytest.warns(UserWarning, match="pnp_fusion_ivw disabled"), \
             pytest.raises(PipelineError, match=r"pnp_fusion_ivw.*holdout_fraction"):
         D.run(ctx("stage4.primary=pnp_fusion_ivw"))
     (art / "holdout_frames.txt").write_text("999999\n")
     with pytest.raises(PipelineError, match=r"holdout_frames.txt: frames \['999999'\] are not in the train"):
-        D._setup(ctx())
+        D.make_setup(ctx())

@@ -6,7 +6,9 @@ import pytest
 
 from neurocs import geometry as geo
 from stage4_localize import analysis as A
+from stage4_localize import calibration as C
 from stage4_localize import localize as L
+from stage4_localize import matching as M
 from stage4_localize import variants as V
 
 P2 = np.array([[7.070493e+02, 0.0, 6.040814e+02, 4.575831e+01],
@@ -17,7 +19,7 @@ _, B = geo.split_p2(P2)
 
 def _gt(centers, yaws, dims=(1.5, 1.6, 4.0), occ=None, matched=None):
     n = len(centers)
-    return A.GTMatch(matched=np.ones(n, bool) if matched is None else np.asarray(matched),
+    return M.GTMatch(matched=np.ones(n, bool) if matched is None else np.asarray(matched),
                      center=np.asarray(centers, float), dims=np.tile(dims, (n, 1)).astype(float),
                      yaw=np.asarray(yaws, float), occluded=np.zeros(n, np.int64) if occ is None else np.asarray(occ),
                      row=np.arange(n))
@@ -28,7 +30,7 @@ def test_box_errors_hand_cases():
     center = np.array([[1.0, 1.0, 11.0], [-1.5, 1.0, 30.0], [0.0, 1.0, 50.0]])
     dims = np.tile([1.5, 1.6, 4.0], (3, 1))
     yaw = np.array([0.0, 0.5 + np.pi, 1.0])
-    e = A.box_errors(center, dims, yaw, gt)
+    e = M.box_errors(center, dims, yaw, gt)
     # row 0: 1 m too far at 10 m -> +0.1, no lateral error, same yaw; IoU of two 4 m long boxes shifted 1 m
     # along their width axis (z, width 1.6): overlap 0.6 / (2 * 1.6 - 0.6) = 0.6 / 2.6
     assert e["depth_rel"][0] == pytest.approx(0.1) and e["lateral"][0] == pytest.approx(0.0)
@@ -47,11 +49,11 @@ def test_box_errors_hand_cases():
 def test_detector_profile_and_expected_iou():
     depth = np.r_[np.full(10, 5.0), np.full(10, 30.0), [45.0]]
     iou = np.r_[np.full(10, 0.8), np.full(10, 0.4), [0.1]]
-    prof = A.detector_iou_profile(depth, iou)
+    prof = C.detector_iou_profile(depth, iou)
     # bins 0-20, 20-40, >40 (only one sample there: fewer than 5 -> the overall mean)
     overall = (8.0 + 4.0 + 0.1) / 21
     assert prof["mean_iou"] == pytest.approx([0.8, 0.4, overall]) and prof["n"] == [10, 10, 1]
-    np.testing.assert_allclose(A.expected_detector_iou(prof, [1.0, 19.9, 20.0, 80.0]), [0.8, 0.8, 0.4, overall])
+    np.testing.assert_allclose(C.expected_detector_iou(prof, [1.0, 19.9, 20.0, 80.0]), [0.8, 0.8, 0.4, overall])
 
 
 def _base(n=3):
@@ -144,28 +146,28 @@ def test_histogram_png_draws_each_series():
 
 def test_robust_mean_square_and_variance_profile():
     # hand case: e^2 = [1, 1, 1, 1, 1e4] -> median 1 -> 1 / median(chi2_1); the outlier does not count
-    assert A.robust_mean_square([1.0, -1.0, 1.0, -1.0, 100.0]) == pytest.approx(1.0 / A.CHI2_1_MEDIAN)
-    assert np.isnan(A.robust_mean_square([np.nan]))
+    assert C.robust_mean_square([1.0, -1.0, 1.0, -1.0, 100.0]) == pytest.approx(1.0 / C.CHI2_1_MEDIAN)
+    assert np.isnan(C.robust_mean_square([np.nan]))
     # a Gaussian sample with a bias: the mean square (sigma^2 + bias^2), robustly
     rng = np.random.default_rng(0)
     e = 0.03 * rng.standard_normal(20000) + 0.01
-    assert A.robust_mean_square(e) == pytest.approx(0.03 ** 2 + 0.01 ** 2, rel=0.05)
+    assert C.robust_mean_square(e) == pytest.approx(0.03 ** 2 + 0.01 ** 2, rel=0.05)
     depth = np.r_[np.full(12, 5.0), np.full(12, 30.0), np.full(3, 50.0)]
     err = np.r_[np.full(12, 0.01), np.full(12, 0.05), np.full(3, 0.2)]
-    errors = {p: err for p in A.FUSION_PARAMS}
-    prof = A.error_variance_profile(depth, errors)
-    pooled = A.robust_mean_square(err)
+    errors = {p: err for p in C.FUSION_PARAMS}
+    prof = C.error_variance_profile(depth, errors)
+    pooled = C.robust_mean_square(err)
     assert prof["n"] == [12, 12, 3]
-    np.testing.assert_allclose(prof["variance"]["yaw"], [0.01 ** 2 / A.CHI2_1_MEDIAN, 0.05 ** 2 / A.CHI2_1_MEDIAN,
+    np.testing.assert_allclose(prof["variance"]["yaw"], [0.01 ** 2 / C.CHI2_1_MEDIAN, 0.05 ** 2 / C.CHI2_1_MEDIAN,
                                                          pooled])                     # 3 < MIN_BIN: pooled
-    v = A.variance_at(prof, [1.0, 25.0, 80.0])
+    v = C.variance_at(prof, [1.0, 25.0, 80.0])
     np.testing.assert_allclose(v["depth_rel"], prof["variance"]["depth_rel"])
 
 
 def test_fusion_errors_hand_case():
     gt = _gt([[1.0, 1.0, 10.0], [0.0, 1.0, 20.0]], [0.1, 3.0], matched=[True, False])
     center = np.array([[1.0, 1.0, 11.0], [0.0, 1.0, 20.0]])
-    e = A.fusion_errors(center, np.array([0.1 - 0.2, 3.0]), np.tile(B, (2, 1)), gt)
+    e = C.fusion_errors(center, np.array([0.1 - 0.2, 3.0]), np.tile(B, (2, 1)), gt)
     assert e["depth_rel"][0] == pytest.approx(0.1) and e["yaw"][0] == pytest.approx(-0.2)
     c = center[0] + B
     g = gt.center[0] + B
@@ -175,7 +177,7 @@ def test_fusion_errors_hand_case():
 
 
 def _var(n, v):
-    return {p: np.full(n, v) for p in A.FUSION_PARAMS}
+    return {p: np.full(n, v) for p in C.FUSION_PARAMS}
 
 
 def test_ivw_fusion_weights_gate_and_limits():
@@ -186,8 +188,8 @@ def test_ivw_fusion_weights_gate_and_limits():
     # equal variances: the midpoint of each parameter (depth: relative midpoint)
     eq = V.ivw_fusion_variant(base, pnp, _var(3, 0.01), _var(3, 0.01), "test")
     assert eq.center[0, 2] == pytest.approx(10.2) and eq.yaw[0] == pytest.approx(0.02)
-    ad, ap = A.viewing_angles(base.center[:1], B[None]), A.viewing_angles(sol.center[:1], B[None])
-    np.testing.assert_allclose(A.viewing_angles(eq.center[:1], B[None]), (ad + ap) / 2, atol=1e-12)
+    ad, ap = C.viewing_angles(base.center[:1], B[None]), C.viewing_angles(sol.center[:1], B[None])
+    np.testing.assert_allclose(C.viewing_angles(eq.center[:1], B[None]), (ad + ap) / 2, atol=1e-12)
     # the flipped yaw (pi away, > 3 combined sigma = 0.42 rad) keeps the detector's yaw, and is counted
     assert eq.yaw[2] == pytest.approx(0.0) and eq.extra["summary"]["gated"]["yaw"] == 1
     # row 1 (no PnP): the detector's row; scores are the pnp variant's
@@ -230,7 +232,7 @@ def test_base_pnp_yaw_and_every_swap_hand_case():
     assert all(v.oracle for v in sw.values())
     d = sw["swap_true_depth"]                     # row 0 at the GT depth 12 on its PnP viewing ray; row 2 its PnP box
     assert d.center[0, 2] == pytest.approx(12.0)
-    np.testing.assert_allclose(A.viewing_angles(d.center[:1], B[None]), A.viewing_angles(sol.center[:1], B[None]), atol=1e-12)
+    np.testing.assert_allclose(C.viewing_angles(d.center[:1], B[None]), C.viewing_angles(sol.center[:1], B[None]), atol=1e-12)
     np.testing.assert_array_equal(d.center[2], sol.center[2])
     np.testing.assert_array_equal(d.center[[1, 3]], base.center[[1, 3]])
     np.testing.assert_array_equal(sw["swap_true_yaw"].yaw, [0.15, 0.2, -0.5, 0.4])
@@ -240,8 +242,8 @@ def test_base_pnp_yaw_and_every_swap_hand_case():
     bd = sw["swap_base_true_depth"]               # the detector's boxes of matched rows at the GT depth
     assert bd.own.tolist() == [True, True, False, False]
     np.testing.assert_allclose(bd.center[:2, 2], [12.0, 21.0])
-    np.testing.assert_allclose(A.viewing_angles(bd.center[:2], B[None].repeat(2, 0)),
-                               A.viewing_angles(base.center[:2], B[None].repeat(2, 0)), atol=1e-12)
+    np.testing.assert_allclose(C.viewing_angles(bd.center[:2], B[None].repeat(2, 0)),
+                               C.viewing_angles(base.center[:2], B[None].repeat(2, 0)), atol=1e-12)
     np.testing.assert_array_equal(bd.yaw, base.yaw)
     assert V.counts(bd, base.in_class) == {"detections": 3, "pnp": 2, "detector": 1, "detector_why": {"no_match": 1}}
     assert bd.why[3] == L.OTHER_CLASS

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from neurocs.seeds import crossfit_halves
-from stage4_localize import analysis as A
+from stage4_localize import calibration as C
 from stage4_localize import driver as D
+from stage4_localize import sources as S
 
 
 def test_crossfit_halves_are_seeded_whole_frame_halves():
@@ -41,28 +42,28 @@ def _ctx(tmp_path, root, detections, *extra):
 def test_each_half_is_calibrated_on_the_other_and_the_train_split_is_never_read(world, tmp_path):
     ctx = _ctx(tmp_path, world, world / "detections")
     classes = tuple(ctx.cfg.dataset.classes)
-    ds, sd = D.open_split(ctx, "val", classes)
-    gt = D.match_gt(ds, sd, classes)
-    cal = D.calibrate_detector(ctx, {"split_calibration": None}, sd, gt, "val")
+    ds, sd = S.open_split(ctx, "val", classes)
+    gt = S.match_gt(ds, sd, classes)
+    cal = C.calibrate_detector(ctx, None, sd, gt, "val")
     half = crossfit_halves(ctx.cfg.run.seed, sd.frame_ids)[sd.frame_of]
     assert cal is not None and cal.half.tolist() == half.tolist() and set(half) == {0, 1}
     for h in (0, 1):
-        other = D.detector_profiles(sd, gt, half == 1 - h)
-        mine = D.detector_profiles(sd, gt, half == h)
+        other = C.detector_profiles(sd, gt, half == 1 - h)
+        mine = C.detector_profiles(sd, gt, half == h)
         sel = half == h
-        for p in A.FUSION_PARAMS:
-            np.testing.assert_array_equal(cal.variance[p][sel], A.variance_at(other["fusion_profile"], sd.depth[sel])[p])
-        np.testing.assert_array_equal(cal.expected_iou[sel], A.expected_detector_iou(other, sd.depth[sel]))
+        for p in C.FUSION_PARAMS:
+            np.testing.assert_array_equal(cal.variance[p][sel], C.variance_at(other["fusion_profile"], sd.depth[sel])[p])
+        np.testing.assert_array_equal(cal.expected_iou[sel], C.expected_detector_iou(other, sd.depth[sel]))
         assert mine["detections"] == sel.sum() and other["detections"] == (~sel).sum()
-    assert not all(np.array_equal(cal.variance[p], A.variance_at(D.detector_profiles(sd, gt)["fusion_profile"],
-                                                                 sd.depth)[p]) for p in A.FUSION_PARAMS)
+    assert not all(np.array_equal(cal.variance[p], C.variance_at(C.detector_profiles(sd, gt)["fusion_profile"],
+                                                                 sd.depth)[p]) for p in C.FUSION_PARAMS)
     # the train split's detections (optimistic: the detector "trained" there) are not read at all
     det = tmp_path / "dets"
     shutil.copytree(world / "detections" / "val", det / "val")
     ctx2 = _ctx(tmp_path, world, det)
-    _, sd2 = D.open_split(ctx2, "val", classes)
-    cal2 = D.calibrate_detector(ctx2, {"split_calibration": None}, sd2, gt, "val")
-    for p in A.FUSION_PARAMS:
+    _, sd2 = S.open_split(ctx2, "val", classes)
+    cal2 = C.calibrate_detector(ctx2, None, sd2, gt, "val")
+    for p in C.FUSION_PARAMS:
         np.testing.assert_array_equal(cal.variance[p], cal2.variance[p])
 
 
@@ -71,14 +72,14 @@ def test_a_named_split_calibrates_on_that_split_and_none_turns_it_off(world, tmp
     classes = tuple(ctx.cfg.dataset.classes)
     prof = D.split_calibration(ctx, "train")
     assert prof["split"] == "train"
-    ds, sd = D.open_split(ctx, "val", classes)
-    cal = D.calibrate_detector(ctx, {"split_calibration": prof}, sd, None, "val")
+    ds, sd = S.open_split(ctx, "val", classes)
+    cal = C.calibrate_detector(ctx, prof, sd, None, "val")
     assert cal.half is None and "train" in cal.source
-    np.testing.assert_array_equal(cal.variance["depth_rel"], A.variance_at(prof["fusion_profile"], sd.depth)["depth_rel"])
+    np.testing.assert_array_equal(cal.variance["depth_rel"], C.variance_at(prof["fusion_profile"], sd.depth)["depth_rel"])
     # the detector's train-split errors are smaller than val's (the simulated optimism), so a calibration there
     # gives it a smaller depth variance than the cross-fitted one
-    gt = D.match_gt(ds, sd, classes)
-    val = D.detector_profiles(sd, gt)
+    gt = S.match_gt(ds, sd, classes)
+    val = C.detector_profiles(sd, gt)
     assert prof["fusion_profile"]["pooled"]["depth_rel"] < val["fusion_profile"]["pooled"]["depth_rel"]
     off = _ctx(tmp_path, world, world / "detections", "stage4.detector_calibration=")
-    assert D.calibrate_detector(off, {"split_calibration": None}, sd, gt, "val") is None
+    assert C.calibrate_detector(off, None, sd, gt, "val") is None

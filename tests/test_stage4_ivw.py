@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stage4_localize import analysis as A
+from stage4_localize import calibration as C
 from stage4_localize import localize as L
 from stage4_localize import variants as V
 
@@ -88,7 +88,7 @@ def test_ivw_hand_case_boxes_score_gate_counts_and_weights():
 
 
 @pytest.mark.parametrize("k,fused", [(1.0, True), (2.0, True), (2.9, True), (3.1, False), (4.0, False), (6.0, False)])
-@pytest.mark.parametrize("param", A.FUSION_PARAMS)
+@pytest.mark.parametrize("param", C.FUSION_PARAMS)
 def test_ivw_gate_sits_between_2_and_4_combined_sigma(param, k, fused):
     """One parameter k combined standard deviations from the detector's (the others equal): fused for
     k <= 2.9, the detector's value for k >= 3.1 -- at two variance scales, so a gate on the variance
@@ -107,11 +107,11 @@ def test_ivw_gate_sits_between_2_and_4_combined_sigma(param, k, fused):
         sol = L.SolveOutput(yaw=np.array([yaw + d["yaw"]]), center=c_pnp, cost=np.zeros(1),
                             status=np.array([L.SOLVED]), num_points=np.array([100]), seconds=0.0)
         pnp = V.pnp_variant(base, sol, np.array([0.5]), "")
-        var = lambda v: {p: np.array([v]) for p in A.FUSION_PARAMS}
+        var = lambda v: {p: np.array([v]) for p in C.FUSION_PARAMS}
         out = V.ivw_fusion_variant(base, pnp, var(vd), var(vp), "test")
         got = {"depth_rel": out.center[0, 2] / z - 1.0, "yaw": out.yaw[0] - yaw,
-               "angle_x": A.viewing_angles(out.center, B_OFF[None])[0, 0] - tx,
-               "angle_y": A.viewing_angles(out.center, B_OFF[None])[0, 1] - ty}
+               "angle_x": C.viewing_angles(out.center, B_OFF[None])[0, 0] - tx,
+               "angle_y": C.viewing_angles(out.center, B_OFF[None])[0, 1] - ty}
         want = 0.75 * d[param] if fused else 0.0
         assert got[param] == pytest.approx(want, abs=1e-9 + 1e-9 * abs(d[param])), (param, k, scale, got)
         assert out.extra["summary"]["gated"][param] == (0 if fused else 1), (param, k, scale)
@@ -217,13 +217,14 @@ def test_pnp_calibration_is_the_students_pnp_on_the_held_out_frames(tiny_world, 
     held = [f for f in train if _matched(tiny_world, [f]) >= 3][0]
     student = ExactStudent(tiny_world, exact={held})
     ctx = _ctx(tiny_world, tmp_path, [held])
-    setup = {"classes": ("Car",), "student": student, "calibration": D.split_calibration(ctx, "train")}
+    from stage4_localize.sources import Setup
+    setup, det_cal = Setup(classes=("Car",), student=student), D.split_calibration(ctx, "train")
     prof = D.pnp_calibration(ctx, setup)
     assert student.seen == [held]
     assert prof["frames"] == 1 and prof["split"] == "train frames held out of stage 3 (1)"
     assert prof["matched_solved"] == sum(prof["n"]) == _matched(tiny_world, [held])
-    det = setup["calibration"]["fusion_profile"]
-    for p in A.FUSION_PARAMS:
+    det = det_cal["fusion_profile"]
+    for p in C.FUSION_PARAMS:
         # exact correspondences: errors ~1e-6 (float32 NOCS), variances ~1e-11; the detector's ~1e-6 .. 1e-2
         assert max(prof["variance"][p]) < 1e-8 < min(det["variance"][p]), (p, prof["variance"][p], det["variance"][p])
     # the same student calibrated on another train frame, where it is shrunk: depth errors ~ -50 %
@@ -252,7 +253,7 @@ def test_ivw_in_the_run_weighs_by_the_held_out_calibration(tiny_world, tmp_path,
     c = ev["pnp_fusion_ivw"]["counts"]
     assert c["pnp"] == m["val"]["solve"]["solved"] and c["pnp"] + c["detector"] == c["detections"] > 0
     n = c["pnp"]
-    for p in A.FUSION_PARAMS:
+    for p in C.FUSION_PARAMS:
         # every fused parameter weighs the PnP ~1 (v_pnp ~1e-11 << v_det), every gated one 0: the mean weight
         # is the fraction not gated (swapped variances would give ~0 everywhere)
         assert f["gated"][p] < n / 2 and f["mean_pnp_weight"][p] == pytest.approx((n - f["gated"][p]) / n, abs=1e-3), (p, f)
@@ -271,16 +272,16 @@ def test_ivw_gate_at_exactly_3_sigma_fuses_and_no_pnp_box_gives_no_weights():
     sol = L.SolveOutput(yaw=np.zeros(2), center=np.array([[0.0, 0.0, 5.0], [3.0, 0.0, 2.0]]), cost=np.zeros(2),
                         status=np.array([L.SOLVED, L.SOLVED]), num_points=np.full(2, 100), seconds=0.0)
     pnp = V.pnp_variant(base, sol, np.array([0.5, 0.5]), "")
-    var = lambda v: {p: np.full(2, v) for p in A.FUSION_PARAMS}
+    var = lambda v: {p: np.full(2, v) for p in C.FUSION_PARAMS}
     out = V.ivw_fusion_variant(base, pnp, var(3 / 16), var(1 / 16), "test")
-    assert out.extra["summary"]["gated"] == {p: 0 for p in A.FUSION_PARAMS}
+    assert out.extra["summary"]["gated"] == {p: 0 for p in C.FUSION_PARAMS}
     assert out.center[0, 2] == 4.25 and out.center[1, 2] == 2.0
-    assert A.viewing_angles(out.center, np.zeros((2, 3)))[1, 0] == pytest.approx(1.125, abs=1e-15)
+    assert C.viewing_angles(out.center, np.zeros((2, 3)))[1, 0] == pytest.approx(1.125, abs=1e-15)
     # no detection with a PnP box: the summary has no mean weights (None, not NaN), nothing gated
     sol_none = L.SolveOutput(yaw=np.full(2, np.nan), center=np.full((2, 3), np.nan), cost=np.zeros(2),
                              status=np.array([L.FEW_POINTS, L.FEW_POINTS]), num_points=np.zeros(2, int), seconds=0.0)
     none = V.ivw_fusion_variant(base, V.pnp_variant(base, sol_none, np.array([0.5, 0.5]), ""), var(3 / 16),
                                 var(1 / 16), "test")
-    assert none.extra["summary"]["mean_pnp_weight"] == {p: None for p in A.FUSION_PARAMS}
-    assert none.extra["summary"]["gated"] == {p: 0 for p in A.FUSION_PARAMS}
+    assert none.extra["summary"]["mean_pnp_weight"] == {p: None for p in C.FUSION_PARAMS}
+    assert none.extra["summary"]["gated"] == {p: 0 for p in C.FUSION_PARAMS}
     np.testing.assert_array_equal(none.center, base.center)
