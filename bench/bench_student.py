@@ -77,7 +77,7 @@ def flops_per_crop(sec) -> float:
     from torch.utils.flop_counter import FlopCounterMode
     from stage3_student.driver import build_student
     m = build_student(sec).train()
-    x = torch.rand(4, 3, sec.crop_size, sec.crop_size)
+    x = torch.rand(4, m.in_channels, sec.crop_size, sec.crop_size)
     with FlopCounterMode(display=False) as fc:
         p = m(x)
         jac = torch.zeros(4, 4, sec.crop_size, sec.crop_size)

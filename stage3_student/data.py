@@ -17,6 +17,9 @@ A training sample is one labelled instance of ``labels_<split>.h5`` (neurocs/lab
    :func:`flip_p2`; its NOCS target is ``(o_x, o_y, -o_z)`` (geometry.flip_nocs_horizontal). The sample
    carries the window, ``P2`` and the 3D box *in the frame of the crop it holds*, so the PnP inside
    training needs no special case for flips.
+4. with ``box_context``, two more input channels (:func:`stage3_student.model.box_context`) from the GT
+   2D boxes of the frame's other labelled instances (every instance of the category is labelled), cut
+   over the same window and mirrored with the crop.
 
 Images are decoded once (:class:`ImageCache`) and kept in memory (the synthetic train split is ~100
 frames of 1242 x 375 = 140 MB); crops are built in numpy / OpenCV, in a prefetch thread (OpenCV and
@@ -40,7 +43,7 @@ from neurocs import kitti
 from neurocs.dataset import resample_map
 from neurocs.labels_h5 import open_label_file, read_index
 
-from .model import crop_image, jitter_box
+from .model import box_context, crop_image, jitter_box
 
 __all__ = ["LabelSet", "ImageCache", "CropParams", "Batch", "flip_p2", "flip_window", "flip_box",
            "make_sample", "collate", "BatchLoader"]
@@ -64,6 +67,12 @@ class LabelSet:
 
     def __len__(self) -> int:
         return len(self.row)
+
+    def other_boxes(self, i: int) -> np.ndarray:
+        """[K, 4] the label 2D boxes of the other instances of instance i's frame (held in this set)."""
+        same = self.frame_id == self.frame_id[i]
+        same[i] = False
+        return self.bbox[same]
 
     def subset(self, idx) -> "LabelSet":
         """The instances idx (in that order)."""
@@ -186,13 +195,15 @@ class CropParams:
     jitter_scale: float = 0.0
     flip_aug: bool = False
     photometric_aug: bool = False
+    box_context: bool = False
 
     @staticmethod
     def from_config(sec, augment: bool) -> "CropParams":
         return CropParams(crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                           jitter_pos=sec.jitter_pos if augment else 0.0,
                           jitter_scale=sec.jitter_scale if augment else 0.0,
-                          flip_aug=sec.flip_aug and augment, photometric_aug=sec.photometric_aug and augment)
+                          flip_aug=sec.flip_aug and augment, photometric_aug=sec.photometric_aug and augment,
+                          box_context=sec.box_context)
 
 
 def _photometric(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -213,7 +224,7 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
     """One crop with its targets (numpy). rng None = no randomness (no jitter / flip / photometric).
 
     flip forces (True/False) or disables the random choice. Returns a dict:
-    crop [S, S, 3] float32 [0, 1]; nocs [S, S, 3] float32; mask [S, S] float32 (soft GT mask);
+    crop [S, S, 3] float32 [0, 1] (+ 2 box-context channels with ``params.box_context``); nocs [S, S, 3] float32; mask [S, S] float32 (soft GT mask);
     nocs_valid [S, S] bool; window [4] float64; P2 [3, 4]; box [7] (h w l x y z ry) — window, P2 and box
     in the (possibly mirrored) frame of the crop; flipped bool; index int."""
     S = params.crop_size
@@ -224,6 +235,7 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
         ls = rng.uniform(-params.jitter_scale, params.jitter_scale)
         bbox = jitter_box(bbox, shift, ls)
     crop, win = crop_image(image, bbox, S, params.enlarge, params.mask_context)
+    ctx = box_context(win, bbox, labels.other_boxes(i), S) if params.box_context else None
     m = labels.mask[i].astype(np.float32)
     # NOCS is supervised where the GT mask and the label both exist (sparse for Lidar/completion labels):
     # a label-weighted average, valid where that weight survives the resampling (> 0.25 keeps single pixels)
@@ -241,6 +253,7 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
     box = labels.box[i].astype(np.float64)
     if flip:
         crop = crop[:, ::-1]
+        ctx = None if ctx is None else ctx[:, ::-1]
         nocs = geo.flip_nocs_horizontal(nocs[:, ::-1]).astype(np.float32)
         mask = mask[:, ::-1]
         valid = valid[:, ::-1]
@@ -251,13 +264,15 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
         x = _photometric(np.ascontiguousarray(crop), rng)
     else:
         x = crop.astype(np.float32) * (1.0 / 255.0)
+    if ctx is not None:
+        x = np.concatenate([x, ctx], -1)
     return dict(crop=np.ascontiguousarray(x), nocs=np.ascontiguousarray(nocs), mask=np.ascontiguousarray(mask),
                 nocs_valid=np.ascontiguousarray(valid), window=window, P2=P2, box=box, flipped=bool(flip), index=int(i))
 
 
 @dataclass
 class Batch:
-    crops: Tensor        # [B, 3, S, S] float32 in [0, 1]
+    crops: Tensor        # [B, 3 (+2 box context), S, S] float32 in [0, 1]
     nocs: Tensor         # [B, S, S, 3] NOCS target
     mask: Tensor         # [B, S, S] soft GT mask
     nocs_valid: Tensor   # [B, S, S] bool

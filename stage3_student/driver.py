@@ -57,7 +57,7 @@ def build_student(sec, device: str = "cpu") -> Student:
     m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                 decoder_channels=sec.decoder_channels, score_channels=sec.score_channels,
                 bf16=resolve_bf16(sec.bf16, device), backbone_width=sec.backbone_width,
-                backbone_stages=sec.backbone_stages)
+                backbone_stages=sec.backbone_stages, box_context=sec.box_context)
     m.meta["bf16"] = m.bf16
     if sec.pretrained:
         if sec.backbone_width != 64:

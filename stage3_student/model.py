@@ -11,6 +11,12 @@ not square) to ``S x S`` with :func:`neurocs.dataset.crop_resize` — the transf
 With ``mask_context`` the pixels whose centre lies outside the (un-enlarged) box are zeroed. Crops enter
 the network as float RGB in [0, 1], ``[B, 3, S, S]``; ImageNet normalization happens inside the model.
 
+With ``box_context`` (:func:`box_context`) a crop carries two more channels, ``[B, 5, S, S]``: the pixels
+inside the frame's *other* 2D boxes whose bottom edge is lower than this box's (on a flat road: nearer, a
+possible occluder) and those inside the other boxes (behind). A crop of an occluded car shows two cars; the
+channels say which one is the target's neighbour. They come from the boxes alone — the GT boxes of the
+frame while training, the frame's detections at test time — so train and test see the same cue.
+
 Outputs (per crop pixel, at full crop resolution)
 -------------------------------------------------
 * ``fg_prob``   [B, S, S] foreground probability (sigmoid), trained by L2 to the GT visible mask.
@@ -51,12 +57,14 @@ from neurocs.pnp import jacobian_wrt_t
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "resnet", "load_pretrained_backbone", "StudentPrediction",
            "Student", "load_student", "jacobian_map", "crop_image", "jitter_box", "flip_prediction",
-           "JAC_SCALE", "IMAGENET_MEAN", "IMAGENET_STD"]
+           "box_context", "JAC_SCALE", "IMAGENET_MEAN", "IMAGENET_STD", "BOX_CONTEXT_CHANNELS"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 JAC_SCALE = 20.0          # the Jacobian map (1/Z and X/Z^2 terms, 1/m) enters the score head times this (m)
 LOG_SIGMA_RANGE = (-7.0, 3.0)  # log_sigma is clamped to this range (NOCS units)
+BOX_CONTEXT_CHANNELS = 2  # box_context: other boxes in front of / behind the target
+SAME_OBJECT_IOU = 0.7     # box_context: another box overlapping the target this much is the same object
 
 
 # ----------------------------------------------------------------------------------------------- ResNet
@@ -116,9 +124,9 @@ class ResNet(nn.Module):
     """torchvision-compatible ResNet trunk without ``avgpool``/``fc``; ``width`` is the stem's channels
     (64 = torchvision; the stages have width x 1, 2, 4, 8 x the block's expansion).
 
-    forward(x [B, 3, H, W]) -> [c1 (stride 2, width ch), l1 (4), l2 (8), l3 (16), l4 (32)]."""
+    forward(x [B, in_channels, H, W]) -> [c1 (stride 2, width ch), l1 (4), l2 (8), l3 (16), l4 (32)]."""
 
-    def __init__(self, block, layers, width: int = 64, stages: int = 4):
+    def __init__(self, block, layers, width: int = 64, stages: int = 4, in_channels: int = 3):
         super().__init__()
         w = int(width)
         if w < 8:
@@ -127,7 +135,7 @@ class ResNet(nn.Module):
             raise ValueError(f"ResNet: stages must be 3 or 4, got {stages}")
         self.stages = int(stages)
         self.inplanes = w
-        self.conv1 = nn.Conv2d(3, w, 7, 2, 3, bias=False)
+        self.conv1 = nn.Conv2d(int(in_channels), w, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(w)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
@@ -170,11 +178,11 @@ class ResNet(nn.Module):
         return [c1, l1, l2, l3, self.layer4(l3)]
 
 
-def resnet(name: str, width: int = 64, stages: int = 4) -> ResNet:
+def resnet(name: str, width: int = 64, stages: int = 4, in_channels: int = 3) -> ResNet:
     if name not in _RESNETS:
         raise ValueError(f"unknown backbone {name!r} (choose from {sorted(_RESNETS)})")
     block, layers = _RESNETS[name]
-    return ResNet(block, layers, width, stages)
+    return ResNet(block, layers, width, stages, in_channels)
 
 
 def load_pretrained_backbone(backbone: ResNet, path: str | Path) -> tuple[list[str], list[str]]:
@@ -189,6 +197,11 @@ def load_pretrained_backbone(backbone: ResNet, path: str | Path) -> tuple[list[s
     if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
         sd = sd["state_dict"]
     sd = {k.removeprefix("module."): v for k, v in sd.items() if not k.removeprefix("module.").startswith("fc.")}
+    stem = backbone.conv1.weight
+    if "conv1.weight" in sd and sd["conv1.weight"].ndim == 4 and sd["conv1.weight"].shape[1] < stem.shape[1]:
+        # box-context channels beyond RGB start at zero: the pretrained filters see the image as they did
+        w = sd["conv1.weight"]
+        sd["conv1.weight"] = torch.cat([w, w.new_zeros(w.shape[0], stem.shape[1] - w.shape[1], *w.shape[2:])], 1)
     res = backbone.load_state_dict(sd, strict=False)
     own = set(backbone.state_dict())
     if not own & set(sd):
@@ -282,6 +295,37 @@ def crop_image(image: np.ndarray, bbox, crop_size: int, enlarge: float = 1.0, ma
     return crop, win
 
 
+def box_context(window, bbox, others, crop_size: int) -> np.ndarray:
+    """The two box-context channels of a crop -> [S, S, 2] float32 in {0, 1}.
+
+    window: the crop's window (x0, y0, x1, y1); bbox [4]: the target's box (x1 y1 x2 y2, as cropped);
+    others [K, 4]: the frame's other boxes. Channel 0 is 1 at the crop pixels whose centre lies inside an
+    other box with a lower bottom edge (``y2`` greater than the target's: nearer on the road, a possible
+    occluder), channel 1 inside an other box with a bottom edge at or above the target's (behind it).
+    A box with 2D IoU > SAME_OBJECT_IOU with the target is the same object (a duplicate detection) and
+    left out."""
+    S = int(crop_size)
+    out = np.zeros((S, S, BOX_CONTEXT_CHANNELS), np.float32)
+    others = np.asarray(others, np.float64).reshape(-1, 4)
+    if not len(others):
+        return out
+    b = np.asarray(bbox, np.float64)
+    ix = np.clip(np.minimum(others[:, 2], b[2]) - np.maximum(others[:, 0], b[0]), 0, None)
+    iy = np.clip(np.minimum(others[:, 3], b[3]) - np.maximum(others[:, 1], b[1]), 0, None)
+    area = lambda r: np.clip(r[..., 2] - r[..., 0], 0, None) * np.clip(r[..., 3] - r[..., 1], 0, None)  # noqa: E731
+    inter = ix * iy
+    iou = inter / np.maximum(area(others) + area(b) - inter, 1e-9)
+    keep = iou <= SAME_OBJECT_IOU
+    if not keep.any():
+        return out
+    uv = crop_pixel_centres(window, (S, S))
+    u, v = uv[..., 0], uv[..., 1]
+    for o in others[keep]:
+        inside = (u >= o[0]) & (u <= o[2]) & (v >= o[1]) & (v <= o[3])
+        out[..., 0 if o[3] > b[3] else 1][inside] = 1.0
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- model
 
 class Student(nn.Module):
@@ -289,7 +333,7 @@ class Student(nn.Module):
 
     def __init__(self, backbone: str = "resnet18", crop_size: int = 64, enlarge: float = 1.0,
                  mask_context: bool = False, decoder_channels: int = 64, score_channels: int = 64,
-                 bf16: bool = True, backbone_width: int = 64, backbone_stages: int = 4):
+                 bf16: bool = True, backbone_width: int = 64, backbone_stages: int = 4, box_context: bool = False):
         super().__init__()
         stride = 32 if int(backbone_stages) == 4 else 16
         if crop_size % stride:
@@ -301,12 +345,16 @@ class Student(nn.Module):
             self.kwargs["backbone_width"] = int(backbone_width)
         if int(backbone_stages) != 4:
             self.kwargs["backbone_stages"] = int(backbone_stages)
+        if box_context:
+            self.kwargs["box_context"] = True
+        self.box_context = bool(box_context)
+        self.in_channels = 3 + (BOX_CONTEXT_CHANNELS if self.box_context else 0)
         self.crop_size = int(crop_size)
         self.enlarge = float(enlarge)
         self.mask_context = bool(mask_context)
         self.bf16 = bool(bf16)
         self.meta: dict = {}
-        self.backbone = resnet(backbone, backbone_width, backbone_stages)
+        self.backbone = resnet(backbone, backbone_width, backbone_stages, self.in_channels)
         C = int(decoder_channels)
         self.decoder = Decoder(self.backbone.channels, C)
         self.head = nn.Sequential(_cbr(C, C), nn.Conv2d(C, 5, 1))   # mask logit, NOCS (3), log_sigma
@@ -334,8 +382,9 @@ class Student(nn.Module):
         return torch.autocast(device_type, dtype=torch.bfloat16, enabled=use)
 
     def make_crops(self, image: np.ndarray, boxes2d: np.ndarray) -> tuple[Tensor, np.ndarray]:
-        """image [H, W, 3] uint8 RGB, boxes2d [B, 4] x1 y1 x2 y2 -> (crops [B, 3, S, S] float in [0, 1] on the
-        model's device, windows [B, 4] int)."""
+        """image [H, W, 3] uint8 RGB, boxes2d [B, 4] x1 y1 x2 y2 (all the frame's boxes: with ``box_context``
+        each crop's context channels are drawn from the others) -> (crops [B, in_channels, S, S] float in
+        [0, 1] on the model's device, windows [B, 4] int)."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"make_crops: image must be [H, W, 3] uint8, got {image.dtype} {image.shape}")
@@ -346,17 +395,24 @@ class Student(nn.Module):
         for i, b in enumerate(boxes2d):
             crops[i], wins[i] = crop_image(image, b, S, self.enlarge, self.mask_context)
         t = torch.from_numpy(crops).to(self.device).permute(0, 3, 1, 2).float().div_(255.0)
+        if self.box_context:
+            ctx = np.stack([box_context(wins[i], b, np.delete(boxes2d, i, 0), S) for i, b in enumerate(boxes2d)]) \
+                if len(boxes2d) else np.zeros((0, S, S, BOX_CONTEXT_CHANNELS), np.float32)
+            t = torch.cat([t, torch.from_numpy(ctx).to(self.device).permute(0, 3, 1, 2)], 1)
         return t, wins
 
     # -- network
     def raw_maps(self, crops: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """crops [B, 3, S, S] in [0, 1] -> (mask_logit [B, S, S], nocs [B, S, S, 3], log_sigma [B, S, S],
+        """crops [B, in_channels, S, S] in [0, 1] -> (mask_logit [B, S, S], nocs [B, S, S, 3], log_sigma [B, S, S],
         features [B, C, S/2, S/2]), float32. bf16 autocast where enabled (falls back to float32 once if
         the bf16 kernels fail)."""
         B, _, S, S2 = crops.shape
-        if crops.ndim != 4 or crops.shape[1] != 3 or S != S2:
-            raise ValueError(f"Student: crops must be [B, 3, S, S], got {tuple(crops.shape)}")
-        x = ((crops - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        if crops.ndim != 4 or crops.shape[1] != self.in_channels or S != S2:
+            raise ValueError(f"Student: crops must be [B, {self.in_channels}, S, S], got {tuple(crops.shape)}")
+        x = (crops[:, :3] - self.mean) / self.std
+        if self.in_channels > 3:
+            x = torch.cat([x, crops[:, 3:]], 1)
+        x = x.contiguous(memory_format=torch.channels_last)
         try:
             with self._autocast(x.device.type):
                 feat = self.decoder(self.backbone(x))

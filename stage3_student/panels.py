@@ -15,7 +15,7 @@ from neurocs import geometry as geo
 from neurocs import viz
 from neurocs.kitti import write_png
 
-from .data import BatchLoader, CropParams
+from .data import CropParams, collate, make_sample
 
 __all__ = ["student_panel", "write_student_panels"]
 
@@ -26,15 +26,6 @@ def _error_rgb(err_cm: np.ndarray, valid: np.ndarray, max_cm: float) -> np.ndarr
     rgb = cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
     rgb[~valid] = 0
     return rgb
-
-
-def _subset(labels, idx: np.ndarray):
-    """The LabelSet's instances ``idx`` (every per-instance array indexed, the rest kept)."""
-    import dataclasses
-    n = len(labels)
-    return dataclasses.replace(labels, **{
-        f.name: getattr(labels, f.name)[idx] for f in dataclasses.fields(labels)
-        if isinstance(getattr(labels, f.name), np.ndarray) and len(getattr(labels, f.name)) == n})
 
 
 @torch.no_grad()
@@ -48,11 +39,11 @@ def student_panel(model, labels, images, sec, device: str, count: int = 4, refer
     area = labels.mask.reshape(n, -1).astype(np.float64).sum(1)
     top = np.argsort(-area, kind="stable")[: max(count * 3, count)]
     pick = np.sort(top[np.linspace(0, len(top) - 1, min(count, len(top))).round().astype(int)])
-    sub = _subset(labels, pick)
     was = model.training
     model.eval()
-    loader = BatchLoader(images, sub, CropParams.from_config(sec, augment=False), len(sub), augment=False,
-                         drop_last=False, prefetch=0)
+    params = CropParams.from_config(sec, augment=False)
+    # samples of the whole set (a crop's box context is drawn from the other instances of its frame)
+    loader = [collate([make_sample(images[labels.frame_id[i]], labels, int(i), params, None) for i in pick])]
     rows, names = [], []
     for batch in loader:
         pred = model.predict(batch.crops.to(device), tta_flip=bool(getattr(sec, "val_tta", False)))
@@ -61,7 +52,7 @@ def student_panel(model, labels, images, sec, device: str, count: int = 4, refer
         lhw = geo.dims_hwl_to_lhw(batch.box[:, :3].numpy())
         for b in range(len(batch)):
             S = batch.mask.shape[1]
-            crop = (batch.crops[b].permute(1, 2, 0).numpy().clip(0, 1) * 255 + 0.5).astype(np.uint8)
+            crop = (batch.crops[b, :3].permute(1, 2, 0).numpy().clip(0, 1) * 255 + 0.5).astype(np.uint8)
             gt = batch.mask[b].numpy() > 0.5
             ref_ok = batch.nocs_valid[b].numpy()
             ref = batch.nocs[b].numpy()
@@ -70,7 +61,7 @@ def student_panel(model, labels, images, sec, device: str, count: int = 4, refer
                      viz.nocs_to_rgb(nocs[b], fg[b] > 0.5), _error_rgb(err, ref_ok & gt, max_cm)]
             rows.append([cv2.resize(t, (S * scale, S * scale), interpolation=cv2.INTER_NEAREST) for t in tiles])
             i = int(batch.index[b])
-            names.append(f"{sub.frame_id[i]}/{int(sub.row[i])}")
+            names.append(f"{labels.frame_id[i]}/{int(labels.row[i])}")
     model.train(was)
     if not rows:
         return None

@@ -167,6 +167,64 @@ def test_mask_context_zeroes_outside_box():
     assert np.all(c[~inside] == 0) and np.allclose(c[inside], 200 / 255)
 
 
+def test_box_context_hand_computed_channels():
+    from stage3_student.model import box_context
+    # window = the box itself (20 x 10 px over a 20 x 10 crop: one pixel per crop pixel, centres at +0.5)
+    box = np.array([0.0, 0.0, 20.0, 10.0])
+    win = (0, 0, 20, 10)
+    others = np.array([[10.0, 5.0, 30.0, 15.0],     # bottom 15 > 10: in front; covers u >= 10, v >= 5
+                       [-5.0, -5.0, 4.0, 8.0],       # bottom 8 <= 10: behind; covers u <= 4, v <= 8
+                       [0.5, 0.0, 20.0, 10.5]])      # IoU 0.93 with the box: the same object, left out
+    c = box_context(win, box, others, 20)            # S x S = 20 x 20 (stretched: v centres at 0.25 + 0.5 k)
+    uv = crop_pixel_centres(win, (20, 20))
+    u, v = uv[..., 0], uv[..., 1]
+    assert c.shape == (20, 20, 2) and c.dtype == np.float32
+    np.testing.assert_array_equal(c[..., 0], ((u >= 10) & (v >= 5)).astype(np.float32))
+    np.testing.assert_array_equal(c[..., 1], ((u <= 4) & (v <= 8)).astype(np.float32))
+    assert c[..., 0].sum() > 0 and c[..., 1].sum() > 0
+    assert not box_context(win, box, np.zeros((0, 4)), 20).any()
+
+
+def test_box_context_same_at_train_and_test_and_mirrored_with_the_flip():
+    # the training sample (GT boxes of the frame's other instances) and the test-time crop (the frame's
+    # boxes passed together to make_crops) carry the same context channels; a flipped sample mirrors them
+    from stage3_student.model import BOX_CONTEXT_CHANNELS
+    H, W, n = 80, 160, 3
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    bbox = np.array([[10.0, 20.0, 70.0, 60.0], [50.0, 30.0, 120.0, 75.0], [100.0, 10.0, 150.0, 40.0]])
+    ls = LabelSet(path=Path("mem"), frame_id=np.array(["000000"] * n), row=np.arange(n),
+                  window=np.array([crop_window(b, 1.0) for b in bbox]), box=np.tile([1.5, 1.6, 4.0, 0, 1, 10, 0.0], (n, 1)),
+                  bbox=bbox, P2=np.tile(p2_for(W, H, 100.0)[None], (n, 1, 1)), nocs=np.zeros((n, 8, 8, 3), np.float16),
+                  mask=np.ones((n, 8, 8), np.uint8))
+    params = CropParams(crop_size=32, box_context=True)
+    m = Student(crop_size=32, box_context=True, bf16=False)
+    crops, _ = m.make_crops(img, bbox)
+    assert m.in_channels == 3 + BOX_CONTEXT_CHANNELS and crops.shape == (n, 5, 32, 32)
+    for i in range(n):
+        s = make_sample(img, ls, i, params, None)
+        np.testing.assert_allclose(s["crop"][..., :3].transpose(2, 0, 1), crops[i, :3].numpy(), atol=1e-6)
+        np.testing.assert_array_equal(s["crop"][..., 3:].transpose(2, 0, 1), crops[i, 3:].numpy())
+        f = make_sample(img, ls, i, params, None, flip=True)
+        np.testing.assert_array_equal(f["crop"][..., 3:], s["crop"][:, ::-1, 3:])
+    # box 1 (bottom 75) is in front of box 0 (bottom 60), box 0 behind box 1
+    assert crops[0, 3].sum() > 0 and crops[0, 4].sum() == 0 and crops[1, 4].sum() > 0 and crops[1, 3].sum() == 0
+    # the network takes 5 channels (normalization only on RGB), rejects 3, and round-trips its kwargs
+    assert m(crops).nocs.shape == (n, 32, 32, 3)
+    with pytest.raises(ValueError, match=r"\[B, 5, S, S\]"):
+        m(crops[:, :3])
+    assert Student(**m.kwargs).backbone.conv1.weight.shape[1] == 5 and "box_context" not in Student(crop_size=32).kwargs
+
+
+def test_pretrained_rgb_stem_loads_into_a_box_context_stem(tmp_path):
+    src = resnet("resnet18")
+    torch.save(src.state_dict(), tmp_path / "r18.pth")
+    m = Student(crop_size=32, box_context=True, bf16=False)
+    load_pretrained_backbone(m.backbone, tmp_path / "r18.pth")
+    w = m.backbone.conv1.weight.detach()
+    assert torch.equal(w[:, :3], src.conv1.weight) and not w[:, 3:].any()
+
+
 # ------------------------------------------------------------------------------------------- backbone
 
 @pytest.mark.parametrize("name,params,chans", [

@@ -22,6 +22,7 @@ class Stage3Config:
     jitter_scale: float = 0.1  # random log-scale jitter of the GT box while training
     enlarge: float = 1.0  # enlarge the crop box by this factor (visual-scope ablation)
     mask_context: bool = False  # zero the image outside the 2D box after enlarging (visual-scope ablation)
+    box_context: bool = False  # two more input channels: the frame's other 2D boxes in front of / behind the target (by their bottom edge; GT boxes in training, detections at test; stage3_student/model.py box_context)
     flip_aug: bool = True  # random horizontal flips with the NOCS lateral axis mirrored
     photometric_aug: bool = True  # brightness / contrast / colour jitter
     w_mask: float = 1.0  # weight of the foreground mask loss
