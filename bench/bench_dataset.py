@@ -66,7 +66,7 @@ def _cfg():
 
 
 def phase_index(root: Path, args) -> dict:
-    from neurocs import kins
+    from neurocs.data import kins
     before = _rss_mb()
     t = time.perf_counter()
     idx = kins.load_kins(root / "training" / "kins" / "instances.json")
@@ -78,7 +78,7 @@ def phase_index(root: Path, args) -> dict:
 def phase_frames(root: Path, args) -> dict:
     import warnings
 
-    from neurocs.dataset import KittiDataset
+    from neurocs.data.dataset import KittiDataset
     from stage1_shape import train as T
     before = _rss_mb()
     ds = KittiDataset(root, "all", _cfg(), load_lidar=False, load_depth=False)
@@ -118,8 +118,8 @@ def phase_frames(root: Path, args) -> dict:
 
 
 def _legacy_read_kins_masks(path, image_id, labels, image_shape):
-    """The old path (before neurocs/kins.py): parse the whole json, then select by image_id == frame."""
-    from neurocs import kins
+    """The old path (before neurocs/data/kins.py): parse the whole json, then select by image_id == frame."""
+    from neurocs.data import kins
     data = json.loads(Path(path).read_text())
     H, W = image_shape
     anns = [a for a in data.get("annotations", []) if int(a.get("image_id", -1)) == int(image_id)]
@@ -131,7 +131,7 @@ def _legacy_read_kins_masks(path, image_id, labels, image_shape):
 
 
 def phase_legacy(root: Path, args) -> dict:
-    from neurocs import kitti
+    from neurocs.data import kitti
     path = root / "training" / "kins" / "instances.json"
     fids = [f"{i:06d}" for i in np.linspace(0, args.images - 1, args.legacy_frames).round().astype(int)]
     t = time.perf_counter()
@@ -145,7 +145,7 @@ def phase_legacy(root: Path, args) -> dict:
 
 def phase_readers(root: Path, args) -> dict:
     from neurocs import geometry as geo
-    from neurocs import kitti
+    from neurocs.data import kitti
     fx = Path(os.environ.get("NEUROCS_KITTI_FIXTURE", REPO.parent / "shared" / "fixtures" / "kitti_real"))
     out = {"phase": "readers"}
     rng = np.random.default_rng(0)

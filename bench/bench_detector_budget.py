@@ -97,8 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("--detector-seeds", type=int, default=4, help="more draws of the noise model per world")
     ap.add_argument("--json", type=Path, default=REPO / "runs" / "bench" / "detector_budget.json")
     args = ap.parse_args(argv)
-    from neurocs.config import load_config
-    from neurocs.pipeline import prepare_data
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import prepare_data
     from neurocs.synth.detector import detector_identity
 
     out = {"worlds": {}}

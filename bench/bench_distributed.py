@@ -45,9 +45,9 @@ def worker(job: dict) -> None:
     """Runs inside torchrun (or alone): one stage's training, rank 0 writes the throughput."""
     import torch
 
-    from neurocs import collective as D
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.train import collective as D
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, StageContext
     D.apply_threads(int(job["threads"]))          # torch, numba (the PnP in stage 3's step) and OpenCV
     shard = D.init_from_env("cpu")
     cfg = load_config(None, job["overrides"])
@@ -95,7 +95,7 @@ def main() -> None:
     ap.add_argument("--box-frames", type=int, default=24, help="frames of the box world (stage 3, 5 cars each)")
     ap.add_argument("--only", choices=["1", "3"], default=None)
     a = ap.parse_args()
-    from neurocs.config import load_config
+    from neurocs.run.config import load_config
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         rows = []

@@ -22,7 +22,7 @@ import time
 def build_set(rng, n_frames=3769, cars_per_frame=4.0, fp_per_frame=9.0):
     import numpy as np
 
-    from neurocs.kitti import Labels
+    from neurocs.data.kitti import Labels
 
     f_cam = 721.5
     gt, dt = {}, {}
@@ -95,7 +95,7 @@ def main(argv=None):
     import numpy as np
 
     from neurocs.evaluation import evaluate, format_table
-    from neurocs.iou import bev_iou, iou_3d_boxes7
+    from neurocs.geometry.iou import bev_iou, iou_3d_boxes7
 
     rng = np.random.default_rng(0)
     t = time.perf_counter()

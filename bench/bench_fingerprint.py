@@ -37,8 +37,8 @@ def make_tree(root: Path, n: int = 7481) -> None:
 
 
 def main() -> None:
-    from neurocs.config import load_config
-    from neurocs.pipeline import data_identity, detections_identity, discover_stages, stage_data_inputs, stage_keys
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import data_identity, detections_identity, discover_stages, stage_data_inputs, stage_keys
     with tempfile.TemporaryDirectory() as td:
         root = Path(td) / "kitti"
         t0 = time.perf_counter()

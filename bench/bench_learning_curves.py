@@ -37,8 +37,8 @@ def _history(path: Path) -> list[dict]:
 
 
 def run_point(config: str | None, overrides: list[str]) -> dict:
-    from neurocs.config import load_config
-    from neurocs.pipeline import run_pipeline
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import run_pipeline
     cfg = load_config(config, overrides)
     t0 = time.time()
     recs = run_pipeline(cfg, "3-4")
@@ -62,7 +62,8 @@ def run_point(config: str | None, overrides: list[str]) -> dict:
 
 
 def plot(points: dict, out: Path) -> None:
-    from neurocs import kitti, viz
+    from neurocs.data import kitti
+    from neurocs import viz
     err = {name: ([c[0] for c in p["val_err_curve"]], [c[1] for c in p["val_err_curve"]]) for name, p in points.items()}
     a = viz.line_plot(err, "student val NOCS error vs training steps", "steps", "median cm", size=(480, 300))
     xs = [p["train_instances"] for p in points.values()]
@@ -97,8 +98,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], dest="overrides")
     ap.add_argument("--out", default=str(ROOT / "bench_out" / "learning_curves"))
     a = ap.parse_args(argv)
-    from neurocs.hw import cpu_model
-    from neurocs.report import matmul_gflops
+    from neurocs.utils.hw import cpu_model
+    from neurocs.reports.report import matmul_gflops
     env = f"{cpu_model()}, float32 matmul {matmul_gflops():.0f} GFLOP/s, {platform.python_version()}"
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from neurocs.pnp import solve_pnp_4dof
+from neurocs.geometry.pnp import solve_pnp_4dof
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from pnp_fixtures import synthetic_problem  # noqa: E402 -- the PnP test fixtures

@@ -28,11 +28,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from neurocs import labels_h5  # noqa: E402
+from neurocs.data import labels_h5  # noqa: E402
 from neurocs.configs.stage1 import Stage1Config  # noqa: E402
 from neurocs.configs.stage2 import Stage2Config  # noqa: E402
 from neurocs.configs.synth import SynthConfig  # noqa: E402
-from neurocs.dataset import KittiDataset  # noqa: E402
+from neurocs.data.dataset import KittiDataset  # noqa: E402
 from stage2_labels.render_labels import render_views, write_label_file  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))      # bench_stage1's timing helpers

@@ -20,7 +20,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from neurocs.config import load_config  # noqa: E402
+from neurocs.run.config import load_config  # noqa: E402
 from stage3_student.data import BatchLoader, CropParams, ImageCache, LabelSet  # noqa: E402
 from stage3_student.driver import build_student, compute_losses, pnp_options  # noqa: E402
 from stage3_student.losses import pnp_on_batch  # noqa: E402

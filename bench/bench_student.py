@@ -37,7 +37,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from neurocs.config import load_config  # noqa: E402
+from neurocs.run.config import load_config  # noqa: E402
 
 BINS = {"distance": ((0, 20, "0-20m"), (20, 40, "20-40m"), (40, 1e9, ">40m")),
         "box_height": ((0, 25, "<25px"), (25, 40, "25-40px"), (40, 1e9, ">=40px")),
@@ -59,8 +59,8 @@ def parse_candidate(text: str) -> tuple[str, list[str]]:
 
 def stage2_artifact(cfg) -> tuple[object, Path]:
     """(the data source, the published stage-2 artifact folder of ``cfg``) — an error if it is not cached."""
-    from neurocs.cache import ArtifactStore
-    from neurocs.pipeline import discover_stages, prepare_data, stage_data_inputs, stage_keys
+    from neurocs.run.cache import ArtifactStore
+    from neurocs.run.pipeline import discover_stages, prepare_data, stage_data_inputs, stage_keys
     data = prepare_data(cfg, generate=False, progress=False)
     stages = discover_stages()
     keys = stage_keys(cfg, stages, data.identity, data.detections_identity, stage_data_inputs(cfg, stages, data.root))
@@ -241,9 +241,9 @@ def main(argv=None) -> int:
                     help="only FLOPs per crop and training crops/s per candidate (no training): cost shares")
     ap.add_argument("--shared", default="", help="say how the cores were shared (recorded, printed)")
     a = ap.parse_args(argv)
-    from neurocs.dataset import KittiDataset
-    from neurocs.hw import cpu_model
-    from neurocs.report import matmul_gflops
+    from neurocs.data.dataset import KittiDataset
+    from neurocs.utils.hw import cpu_model
+    from neurocs.reports.report import matmul_gflops
     from stage3_student.data import ImageCache, LabelSet
     from stage3_student.driver import exact_label_set
     torch.set_num_threads(a.threads)

@@ -12,7 +12,7 @@ with flat arrays and numba kernels:
   with ``|y2 - y1| < min_height`` is ignored_dt = 1 whatever its class; otherwise 0 for the current class
   and -1 for others. DontCare regions are the GT rows named exactly ``"DontCare"``.
 * Overlaps: 2D IoU (``image_box_overlap``), rotated BEV IoU on (x, z, l, w, ry), 3D IoU = BEV
-  intersection x vertical overlap (y down, box spans [y - h, y]) / union volume (:mod:`neurocs.iou`).
+  intersection x vertical overlap (y down, box spans [y - h, y]) / union volume (:mod:`neurocs.geometry.iou`).
 * ``compute_statistics``: first pass (no FP) assigns each non-ignored GT the highest-scoring free
   detection with overlap > min_overlap and collects the scores of the true positives (TPs);
   ``get_thresholds`` picks up to 41 score thresholds from them so that recall steps by ~1/40; the second
@@ -65,16 +65,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 from numba import njit
-from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
-from neurocs.iou import bev_boxes_from_kitti, bev_overlap_blocks, boxes7_from_kitti, overlap_3d_blocks
-from neurocs.kitti import KittiFormatError, Labels, read_label, write_png
+from neurocs.geometry.iou import bev_boxes_from_kitti, bev_overlap_blocks, boxes7_from_kitti, overlap_3d_blocks
+from neurocs.data.kitti import KittiFormatError, Labels, read_label, write_png
 
 __all__ = ["EvalResult", "evaluate", "evaluate_dirs", "format_table", "plot_pr_curves",
            "MIN_HEIGHT", "MAX_OCCLUSION", "MAX_TRUNCATION", "N_SAMPLE_PTS", "METRICS", "DIFFICULTIES",
            "GROUPS", "min_overlaps_for"]
 
-from neurocs.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
+from neurocs.data.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
 N_SAMPLE_PTS = 41
 DIFFICULTIES = ("easy", "moderate", "hard")
 METRICS = ("bbox", "bev", "3d")       # plus "aos", computed with the bbox matching

@@ -1,7 +1,7 @@
 """Drawing helpers (OpenCV only): 3D boxes projected on images, bird's-eye views, NOCS colour maps, mosaics.
 
-All images are RGB uint8 ``[H, W, 3]`` (as :func:`neurocs.kitti.read_image` returns and
-:func:`neurocs.kitti.write_png` writes); colours are RGB tuples. Functions return new images and never
+All images are RGB uint8 ``[H, W, 3]`` (as :func:`neurocs.data.kitti.read_image` returns and
+:func:`neurocs.data.kitti.write_png` writes); colours are RGB tuples. Functions return new images and never
 modify their inputs. Boxes follow the KITTI label convention of :mod:`neurocs.geometry` (bottom-centre
 location, h w l, ry).
 """

@@ -59,7 +59,7 @@ class Row:
 
 
 def figures(summary: dict) -> dict[str, float | None]:
-    """The compared figures of one run's summary.json (neurocs.report)."""
+    """The compared figures of one run's summary.json (neurocs.reports.report)."""
     st = {k: (v.get("manifest") or {}).get("metrics", {}) for k, v in (summary.get("stages") or {}).items()}
     ap = (summary.get("headline") or {}).get("ap40_3d_moderate") or {}
     s1, s3 = st.get("stage1_shape", {}), st.get("stage3_student", {})
@@ -128,8 +128,8 @@ def step_tests(log: Path) -> list[Row]:
 
 
 def step_tiny(work: Path, log: Path) -> tuple[list[Row], dict]:
-    cli = [PY, "-m", "neurocs.cli"]
-    prep = ("import sys; from neurocs.config import load_config; from neurocs.pipeline import prepare_data; "
+    cli = [PY, "-m", "neurocs.run.cli"]
+    prep = ("import sys; from neurocs.run.config import load_config; from neurocs.run.pipeline import prepare_data; "
             "prepare_data(load_config(sys.argv[1], sys.argv[2:]), progress=False)")
     sh([PY, "-c", prep, str(REPO / "configs" / "tiny.yaml"), f"dataset.root={work / 'data'}"], 120, log)
     procs = {}                                      # the shared world exists: both runs at once (CPU needs no GPU)
@@ -164,7 +164,7 @@ def step_tiny(work: Path, log: Path) -> tuple[list[Row], dict]:
 PNP_CODE = r"""
 import json, sys, time, numpy as np, torch
 sys.path.insert(0, "tests")                  # the PnP test fixtures (run with cwd = the repository)
-from neurocs.pnp import solve_pnp_4dof
+from neurocs.geometry.pnp import solve_pnp_4dof
 from pnp_fixtures import synthetic_problem
 out = {}
 for N in (1024, 8192):
@@ -236,7 +236,7 @@ def step_ddp(work: Path, log: Path, ngpu: int) -> list[Row]:
     nccl_ok = log.read_text().count("NCCL_OK") >= ngpu
     rows.append(Row(f"NCCL all-reduce + DDP gradient, {ngpu} GPU(s)", "–", f"rc {rc}, {s:.0f} s", "exit 0, every rank",
                     "ok" if rc == 0 and nccl_ok else "FAIL"))
-    rc, s = sh(run + ["-m", "neurocs.distributed"] + tiny_args(work, "runs_cuda", "cuda") +
+    rc, s = sh(run + ["-m", "neurocs.run.distributed"] + tiny_args(work, "runs_cuda", "cuda") +
                ["run", "--stages", "3", "--force"], 300, log)
     rows.append(Row(f"stage 3 under torchrun, NCCL, {ngpu} process(es)", "–", f"rc {rc}, {s:.0f} s", "exit 0",
                     "ok" if rc == 0 else "FAIL"))
@@ -248,7 +248,7 @@ def step_throughput(work: Path, log: Path) -> tuple[list[Row], dict]:
             "--set", f"dataset.root={work / 'data_speed'}", "--set", "run.device=cuda", "--set", "run.progress=false",
             "--set", "synth.frames=40", "--set", "stage1.steps=150", "--set", "stage1.checkpoint_every=1000",
             "--set", "stage3.epochs=3", "--set", "stage3.val_every=1000"]
-    rc, s = sh([PY, "-m", "neurocs.cli"] + args + ["run", "--stages", "1-3"], 420, log)
+    rc, s = sh([PY, "-m", "neurocs.run.cli"] + args + ["run", "--stages", "1-3"], 420, log)
     root = work / "runs_speed" / "synthetic"
     rays = crops = None
     for m in root.glob("stage1_shape/*/manifest.json"):

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Mutation testing of the modules whose headline claims the tests must guard (docs/MUTATION.md):
 #   variants   stage4_localize/variants.py       against the stage-4 tests
-#   key        neurocs/pipeline.py: kitti_identity, stage_keys; neurocs/config.py: config_hash
+#   key        neurocs/run/pipeline.py: kitti_identity, stage_keys; neurocs/run/config.py: config_hash
 #              against tests/test_cache_key.py (+ the pipeline-frame and config tests)
 #   evaluation neurocs/evaluation.py's AP / difficulty / overlap functions (_ignore_masks, _precision_curves,
 #              _ap11, _ap40, min_overlaps_for, _image_blocks; not its file reading, tables and plots) against
@@ -74,9 +74,9 @@ targets=("$@"); [ ${#targets[@]} -gt 0 ] || targets=(variants key evaluation ker
 for t in "${targets[@]}"; do
   case $t in
     variants)   run_mutmut variants stage4_localize/variants.py "$VARIANT_TESTS" ;;
-    key)        run_mutmut key "neurocs/pipeline.py neurocs/config.py" \
+    key)        run_mutmut key "neurocs/run/pipeline.py neurocs/run/config.py" \
                   "tests/test_cache_key.py tests/test_pipeline_frame.py tests/test_config.py" \
-                  "neurocs.pipeline.x_kitti_identity*" "neurocs.pipeline.x_stage_keys*" "neurocs.config.x_config_hash*" ;;
+                  "neurocs.run.pipeline.x_kitti_identity*" "neurocs.run.pipeline.x_stage_keys*" "neurocs.run.config.x_config_hash*" ;;
     evaluation) run_mutmut evaluation neurocs/evaluation.py "tests/test_evaluation.py" \
                   "neurocs.evaluation.x__ignore_masks*" "neurocs.evaluation.x__precision_curves*" \
                   "neurocs.evaluation.x__ap11*" "neurocs.evaluation.x__ap40*" "neurocs.evaluation.x_min_overlaps_for*" \

@@ -52,7 +52,7 @@ def _patch(name: str) -> None:
             raise OSError(errno.ENOSPC, "No space left on device")
         world.write_npz = full
     elif name == "png_enospc":
-        from neurocs import kitti
+        from neurocs.data import kitti
 
         def full(path, array):
             raise OSError(errno.ENOSPC, "No space left on device")
@@ -107,7 +107,7 @@ def _patch(name: str) -> None:
 def child(argv: list[str]) -> None:
     patch, args = argv[0], argv[1:]
     _patch(patch)
-    from neurocs.cli import main
+    from neurocs.run.cli import main
     main(args, prog_name="neurocs-pipeline")
 
 
@@ -265,7 +265,7 @@ case("eval --json --force replaces", "outputs", lambda t: EVAL(t) + ["--json", s
 
 def _label_h5(path: Path) -> None:
     import numpy as np
-    from neurocs.labels_h5 import create_label_file, mark_complete
+    from neurocs.data.labels_h5 import create_label_file, mark_complete
     f = create_label_file(path, 2, 16, "train", "k", "")
     f["frame_id"][:] = [b"000000", b"000001"]
     f["nocs"][:] = np.random.default_rng(0).uniform(-0.5, 0.5, (2, 16, 16, 3)).astype(np.float16)
@@ -300,7 +300,7 @@ for ext in (".md", ".json"):
 
 
 def _damaged_h5_artifact(t: Path) -> None:
-    from neurocs.cache import file_records
+    from neurocs.run.cache import file_records
     a = t / "a" / "stage2_labels" / "k"
     a.mkdir(parents=True)
     _label_h5(a / "labels_train.h5")
@@ -343,8 +343,8 @@ for patch, needle in (("npz_enospc", "No space left on device: free space there"
 # --- the cache on a KITTI root with published stand-in artifacts
 def _kitti_root(t: Path) -> Path:
     import numpy as np
-    from neurocs import kitti as K
-    from neurocs.kins import write_kins_json
+    from neurocs.data import kitti as K
+    from neurocs.data.kins import write_kins_json
     from neurocs.synth.calib import kitti_calib
     root = t / "kitti"
     tr = root / "training"
@@ -372,9 +372,9 @@ def _kargs(t: Path, *more) -> list[str]:
 
 def _publish_all(t: Path, over=()) -> None:
     """Stand-in artifacts of all four stages under their real keys (what `run` would have published)."""
-    from neurocs.cache import ArtifactStore
-    from neurocs.config import load_config
-    from neurocs.pipeline import (DataSource, _manifest, dump_config, detections_identity, discover_stages,
+    from neurocs.run.cache import ArtifactStore
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import (DataSource, _manifest, dump_config, detections_identity, discover_stages,
                                   kitti_identity, stage_data_inputs, stage_keys, to_plain)
     _kitti_root(t)
     a = _kargs(t, *over)
@@ -515,8 +515,8 @@ def _tiny(t: Path, *more) -> list[str]:
 
 
 def _half_checkpoint(t: Path) -> None:
-    from neurocs.config import load_config
-    from neurocs.pipeline import data_identity, detections_identity, discover_stages, stage_keys
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import data_identity, detections_identity, discover_stages, stage_keys
     a = _tiny(t)
     cfg = load_config(str(TINY), a[3::2])
     key = stage_keys(cfg, discover_stages(), data_identity(cfg), detections_identity(cfg))["stage1_shape"]

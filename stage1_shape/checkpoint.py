@@ -13,8 +13,8 @@ from typing import Any
 import torch
 import torch.nn as nn
 
-from neurocs.atomic import atomic_torch_save  # the one home of atomic writes (re-exported)
-from neurocs.errors import DamagedFileError
+from neurocs.utils.atomic import atomic_torch_save  # the one home of atomic writes (re-exported)
+from neurocs.utils.errors import DamagedFileError
 from stage1_shape.model import ShapeModel
 
 __all__ = ["model_kwargs", "build_shape_model", "save_shape_model", "load_shape_model", "atomic_torch_save",

@@ -20,7 +20,7 @@
 Everything random draws from one ``torch.Generator`` on ``ctx.device`` seeded with ``cfg.run.seed``
 (model initialization from a forked global RNG seeded likewise), so CPU runs are deterministic.
 
-Under torchrun (``ctx.shard.group``, see :mod:`neurocs.collective`) every rank builds the same bank and
+Under torchrun (``ctx.shard.group``, see :mod:`neurocs.train.collective`) every rank builds the same bank and
 draws the same global batch; it computes the loss of its contiguous share of the instances
 (:func:`stage1_shape.train.training_step_shard`, global denominators, world-scaled) through
 ``DistributedDataParallel``; the logged terms are all-reduced. Rank 0 alone writes checkpoints, metrics
@@ -37,15 +37,15 @@ import cv2
 import numpy as np
 import torch
 
-from neurocs import collective as D
-from neurocs import seeds
-from neurocs.atomic import atomic_write_bytes
-from neurocs.config import to_plain
-from neurocs.dataset import KittiDataset
-from neurocs.progress import progress_bar
-from neurocs.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
-from neurocs.tb import open_board
-from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
+from neurocs.train import collective as D
+from neurocs.utils import seeds
+from neurocs.utils.atomic import atomic_write_bytes
+from neurocs.run.config import to_plain
+from neurocs.data.dataset import KittiDataset
+from neurocs.utils.progress import progress_bar
+from neurocs.run.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
+from neurocs.train.tb import open_board
+from neurocs.train.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 from stage1_shape import report
 from stage1_shape import train as T
 from stage1_shape.checkpoint import build_shape_model, save_shape_model
@@ -69,7 +69,7 @@ def model_kwargs_from_section(sec) -> dict:
 
 def build_model(sec, seed: int) -> ShapeModel:
     """The model of a Stage1Config, initialized from the global RNG forked and seeded with ``seed``
-    (``neurocs.seeds.stage1_seed``; the caller's global RNG state is left untouched)."""
+    (``neurocs.utils.seeds.stage1_seed``; the caller's global RNG state is left untouched)."""
     with seeds.torch_global_rng(seeds.stage1_seed(seed)):
         return build_shape_model(model_kwargs_from_section(sec))
 
@@ -292,7 +292,7 @@ def _train_bank(ctx: StageContext) -> tuple[T.InstanceBank, dict]:
     bank = T.pack_bank(recs, torch.device(ctx.device), use_lidar=uses_lidar, use_depth=uses_depth,
                        fg_weight=sec.fg_sample_weight, boundary_weight=sec.boundary_sample_weight,
                        point_weight=sec.point_sample_weight)
-    # train-split instance rows with / without a mask, and why (KINS: neurocs.dataset.KittiDataset.mask_counts)
+    # train-split instance rows with / without a mask, and why (KINS: neurocs.data.dataset.KittiDataset.mask_counts)
     counts["masks"] = ds.mask_counts() or {"format": "png", "rows": counts["seen"],
                                            "with_mask": counts["seen"] - counts["empty_mask"]}
     return bank, counts

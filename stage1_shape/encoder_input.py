@@ -2,14 +2,14 @@
 
 The encoder sees the object's crop window (``InstanceView.window``: the 2D box enlarged, possibly leaving
 the image; pixels outside the image are black) resampled to ``S x S`` (stretched, not letter-boxed) with
-:func:`neurocs.dataset.crop_resize` -- the same pixel-centre transform as every other crop map -- as four
+:func:`neurocs.data.dataset.crop_resize` -- the same pixel-centre transform as every other crop map -- as four
 channels: RGB in [0, 1] and the instance's visible mask (bilinear, so in [0, 1]).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from neurocs.dataset import InstanceView, crop_resize
+from neurocs.data.dataset import InstanceView, crop_resize
 
 __all__ = ["encoder_input"]
 

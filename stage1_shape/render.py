@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry
-from neurocs.dataset import crop_pixel_centres
+from neurocs.data.dataset import crop_pixel_centres
 
 __all__ = [
     "CropRays", "RenderOutput", "RenderMaps", "crop_pixel_uv", "rays_for_crop", "ray_cube_intersection",

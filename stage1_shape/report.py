@@ -3,7 +3,7 @@ figures of ``manifest.json``'s metrics), its learning curves (``metrics.jsonl``)
 (``previews/``), all written by :mod:`stage1_shape.driver`."""
 from __future__ import annotations
 
-from neurocs.reporting import (ReportSection, SectionInput, add_pictures, artifact_link, figure_table, fmt,
+from neurocs.reports.reporting import (ReportSection, SectionInput, add_pictures, artifact_link, figure_table, fmt,
                                learning_curves)
 
 __all__ = ["section"]

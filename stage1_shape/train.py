@@ -16,8 +16,8 @@ Every usable instance is extracted once into compact tensors (all on the trainin
   the RGB target in [0, 1] (bilinear), the completion NOCS target and its validity (nearest), the Lidar
   NOCS target (see :func:`lidar_targets`), and on the synthetic world the exact NOCS and mask (nearest).
 
-All resampling uses :func:`neurocs.dataset.crop_resize` over the crop's own window ``(0, 0, w, h)``, whose
-output pixel centres are :func:`neurocs.dataset.crop_pixel_centres`; rays go through exactly those image
+All resampling uses :func:`neurocs.data.dataset.crop_resize` over the crop's own window ``(0, 0, w, h)``, whose
+output pixel centres are :func:`neurocs.data.dataset.crop_pixel_centres`; rays go through exactly those image
 points (:func:`stage1_shape.render.rays_for_crop`).
 
 Ray sampling
@@ -39,8 +39,8 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry as geo
-from neurocs.collective import shard_range
-from neurocs.dataset import InstanceView, crop_resize
+from neurocs.train.collective import shard_range
+from neurocs.data.dataset import InstanceView, crop_resize
 from stage1_shape import losses as L
 from stage1_shape.encoder_input import encoder_input
 from stage1_shape.model import Latents, ShapeModel
@@ -110,7 +110,7 @@ def ray_grid_hw(window, max_side: int) -> tuple[int, int]:
 
 
 def crop_rays(P2, window, hw, center, ry, dims_hwl) -> tuple[np.ndarray, np.ndarray]:
-    """Rays in the box's NOCS space through the pixel centres :func:`neurocs.dataset.crop_pixel_centres`
+    """Rays in the box's NOCS space through the pixel centres :func:`neurocs.data.dataset.crop_pixel_centres`
     of ``window`` at ``hw`` -> (origin [3], dirs [h*w, 3] NOCS per metre, row-major)
     (:func:`stage1_shape.render.rays_for_crop`, the one home of crop rays)."""
     rays = rays_for_crop(P2, window, hw, center, ry, dims_hwl)

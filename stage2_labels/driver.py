@@ -1,13 +1,13 @@
 """Stage 2 driver: NOCS pseudo ground truth rendered from the stage-1 shape model into HDF5.
 
 For each split of ``stage2.splits`` ("train" -> ``dataset.train_split``, "val" -> ``dataset.val_split``,
-anything else is an ImageSets name; :mod:`neurocs.splits`) writes ``labels_<imageset>.h5``, named, like its
-metrics and quality entries, after the ImageSets name (schema: :mod:`neurocs.labels_h5`;
+anything else is an ImageSets name; :mod:`neurocs.data.splits`) writes ``labels_<imageset>.h5``, named, like its
+metrics and quality entries, after the ImageSets name (schema: :mod:`neurocs.data.labels_h5`;
 rendering and resuming: :mod:`stage2_labels.render_labels`). On the synthetic world it then measures the
 labels against the exact NOCS (:mod:`stage2_labels.quality`): ``quality.json``, a printed table and
 ``quality_<split>.png``.
 
-Sharding (:mod:`neurocs.collective`): with ``ctx.shard`` = i/n each process renders the contiguous block i
+Sharding (:mod:`neurocs.train.collective`): with ``ctx.shard`` = i/n each process renders the contiguous block i
 of the split's fixed instance batches into ``labels_<split>.h5.shard-i-of-n``; under torchrun rank 0 then
 merges the parts (after a barrier) into ``labels_<split>.h5``; independent ``--shard`` processes leave
 their parts, and the next run without a shard merges them (rendering whatever no part holds). The batches
@@ -24,13 +24,13 @@ from pathlib import Path
 import torch
 import yaml
 
-from neurocs import collective as D
-from neurocs import labels_h5
-from neurocs.config import to_plain
-from neurocs.dataset import KittiDataset
-from neurocs.errors import with_filename
-from neurocs.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
-from neurocs.splits import imageset_of
+from neurocs.train import collective as D
+from neurocs.data import labels_h5
+from neurocs.run.config import to_plain
+from neurocs.data.dataset import KittiDataset
+from neurocs.utils.errors import with_filename
+from neurocs.run.stage import DataReads, DataSource, StageContext, StageSpec, kitti_root_problems, split_file_problems
+from neurocs.data.splits import imageset_of
 from stage2_labels import quality as Q
 from stage2_labels import report
 from stage2_labels.render_labels import shard_file, shard_files, write_label_file

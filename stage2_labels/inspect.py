@@ -17,9 +17,9 @@ import click
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs import labels_h5
-from neurocs.cache import verify_artifact_file
-from neurocs.paths import UserPath, claim_outputs
+from neurocs.data import labels_h5
+from neurocs.run.cache import verify_artifact_file
+from neurocs.run.paths import UserPath, claim_outputs
 
 __all__ = ["InstanceCloud", "instance_cloud", "box_lineset_arrays", "label_file_summary", "inspect_cmd",
            "BOX_EDGES"]

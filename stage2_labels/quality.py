@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Iterable, NamedTuple
 
 import numpy as np
-from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs import geometry as geo
-from neurocs import labels_h5
-from neurocs.dataset import InstanceView, KittiDataset, crop_resize, instance_view
+from neurocs.data import labels_h5
+from neurocs.data.dataset import InstanceView, KittiDataset, crop_resize, instance_view
 
 __all__ = [
     "OCC_THRESHOLD", "DIST_BINS", "nocs_error_cm", "LidarSample", "lidar_sample", "InstanceQuality", "instance_quality", "map_pixel_of_uv",
@@ -273,7 +273,7 @@ def quality_json(results: Iterable[SplitQuality]) -> dict:
 
 
 def write_quality_json(path: str | Path, results: Iterable[SplitQuality]) -> None:
-    from neurocs.kitti import atomic_write_text
+    from neurocs.data.kitti import atomic_write_text
     atomic_write_text(path, json.dumps(quality_json(results), indent=2) + "\n")
 
 
@@ -300,7 +300,7 @@ def write_panel(path: str | Path, items, scale: int = 2, max_cm: float = 20.0) -
     """PNG panel, one row per (LabelInstance, InstanceView): image crop | GT mask | rendered NOCS (occupancy
     > 0.5) | exact NOCS | error map (0 .. max_cm cm, TURBO)."""
     import cv2
-    from neurocs.kitti import write_png
+    from neurocs.data.kitti import write_png
 
     rows, names = [], []
     for lab, view in items:

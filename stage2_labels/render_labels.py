@@ -3,7 +3,7 @@
 Rays
 ----
 A label map of ``S x S`` pixels covers the crop window (x0, y0, x1, y1) of the image, stretched; its pixel
-(i, j) is centred at the image point :func:`neurocs.dataset.crop_pixel_centres` gives (the same transform
+(i, j) is centred at the image point :func:`neurocs.data.dataset.crop_pixel_centres` gives (the same transform
 as ``crop_resize`` for images and masks). One ray per map pixel starts at camera 2's centre, goes through
 that image point (``geometry.pixel_rays_cam``, unit direction, ``t`` in metres) and is moved into the NOCS
 space of the instance's ground-truth box (``X_obj = R_y(ry)^T (X_cam - centre)``, then ``/ [l, h, w]``) --
@@ -41,11 +41,11 @@ from typing import Callable, NamedTuple, Sequence
 import h5py
 import numpy as np
 import torch
-from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
 from neurocs import geometry as geo
-from neurocs import labels_h5
-from neurocs.dataset import InstanceView, KittiDataset, crop_pixel_centres, crop_resize, instance_view
+from neurocs.data import labels_h5
+from neurocs.data.dataset import InstanceView, KittiDataset, crop_pixel_centres, crop_resize, instance_view
 
 __all__ = [
     "LabelMaps", "render_label_maps", "render_views", "visible_mask_map",
@@ -286,7 +286,7 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     (:func:`raw_label_maps`; model unused, the dataset must load Lidar / depth) — the paper's "w/o NeRF" rows.
 
     shard (i, n) with n > 1: render only the contiguous block i of n of the fixed batches
-    (:func:`neurocs.collective.shard_range` over the batch indices) and leave ``path`` as an *unfinished*
+    (:func:`neurocs.train.collective.shard_range` over the batch indices) and leave ``path`` as an *unfinished*
     part (not marked complete; ``path`` should be :func:`shard_file`). merge_from: parts whose done batches
     are copied into this file before rendering what is still missing. Since the batches are fixed, a file
     merged from any number of parts holds exactly the arrays of an unsharded run.
@@ -322,7 +322,7 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
         done = f["done"][...] if n else np.zeros(0, bool)
         starts = list(range(0, n, B))
         if shard[1] > 1:
-            from neurocs.collective import shard_range
+            from neurocs.train.collective import shard_range
             lo, hi = shard_range(len(starts), int(shard[0]), int(shard[1]))
             starts = starts[lo:hi]
         todo = [b for b in starts if not done[b:b + B].all()]

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from neurocs.reporting import ReportSection, SectionInput, add_pictures, artifact_link, fmt
+from neurocs.reports.reporting import ReportSection, SectionInput, add_pictures, artifact_link, fmt
 
 __all__ = ["section"]
 

@@ -1,13 +1,13 @@
 """Training data of the student: object-centric crops from cached images + label maps from the HDF5.
 
-A training sample is one labelled instance of ``labels_<split>.h5`` (neurocs/labels_h5.py):
+A training sample is one labelled instance of ``labels_<split>.h5`` (neurocs/data/labels_h5.py):
 
 1. the GT 2D box jittered like a detector's box (:func:`stage3_student.model.jitter_box`: shift
    ``U(-jitter_pos, jitter_pos)`` x its size per axis, log-scale ``U(-jitter_scale, jitter_scale)``), enlarged
    by ``enlarge`` into the crop window; the image is cut and resized to ``S x S``
    (:func:`stage3_student.model.crop_image`, the exact transform used at test time);
 2. the label maps (over the label file's own window) are resampled onto the same window with
-   :func:`neurocs.dataset.resample_map`: the GT mask bilinearly (a soft mask), the NOCS as the
+   :func:`neurocs.data.dataset.resample_map`: the GT mask bilinearly (a soft mask), the NOCS as the
    mask-weighted average ``resample(nocs * m) / resample(m)`` so that no background value bleeds into the
    NOCS at the silhouette; NOCS is supervised where the resampled mask > 0.5 (``nocs_valid``);
 3. augmentation that keeps the geometry honest: photometric jitter (brightness, contrast, saturation,
@@ -38,10 +38,10 @@ import torch
 from torch import Tensor
 
 from neurocs import geometry as geo
-from neurocs import seeds
-from neurocs import kitti
-from neurocs.dataset import resample_map
-from neurocs.labels_h5 import open_label_file, read_index
+from neurocs.utils import seeds
+from neurocs.data import kitti
+from neurocs.data.dataset import resample_map
+from neurocs.data.labels_h5 import open_label_file, read_index
 
 from .model import box_context, crop_image, jitter_box
 
@@ -113,7 +113,7 @@ class LabelSet:
 
     @staticmethod
     def load(path: str | Path) -> "LabelSet":
-        """Read a complete label file (validated by neurocs.labels_h5.open_label_file)."""
+        """Read a complete label file (validated by neurocs.data.labels_h5.open_label_file)."""
         path = Path(path)
         with open_label_file(path) as f:
             idx = read_index(f)
@@ -134,7 +134,7 @@ class ImageCache:
     """Decoded RGB images of the frames a label set refers to, read once from ``<image_dir>/<fid>.png``."""
 
     def __init__(self, image_dir: str | Path, frame_ids, progress: bool = False):
-        from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+        from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
         self.image_dir = Path(image_dir)
         self.images: dict[str, np.ndarray] = {}
         for fid in tqdm(sorted(set(frame_ids)), desc="decode images", disable=not progress, leave=False):
@@ -324,7 +324,7 @@ class BatchLoader:
                  num_workers: int = 0, prefetch: int = 2, indices: np.ndarray | None = None,
                  shard: tuple[int, int] = (0, 1)):
         """shard (i, n): build only the contiguous share i of n of every global batch
-        (:func:`neurocs.collective.shard_range`; a DDP rank's rows). ``global_sizes`` holds the size of
+        (:func:`neurocs.train.collective.shard_range`; a DDP rank's rows). ``global_sizes`` holds the size of
         each global batch."""
         n = len(labels) if indices is None else len(indices)
         base = np.arange(len(labels)) if indices is None else np.asarray(indices)
@@ -340,7 +340,7 @@ class BatchLoader:
         self.shard = (int(shard[0]), int(shard[1]))
         self._positions = None                          # positions into order of each (sharded) batch
         if self.shard[1] > 1:
-            from neurocs.collective import shard_range
+            from neurocs.train.collective import shard_range
             self._positions = []
             for k, g in enumerate(self.global_sizes):
                 a, b = shard_range(g, *self.shard)

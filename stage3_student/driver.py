@@ -27,21 +27,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from neurocs import collective as C
+from neurocs.train import collective as C
 from neurocs import geometry as geo
-from neurocs import seeds
-from neurocs.atomic import atomic_torch_save, atomic_write_text
-from neurocs.splits import HOLDOUT_FILE, holdout_text
-from neurocs.dataset import KittiDataset, crop_resize, crop_window
-from neurocs.labels_h5 import label_file_name
-from neurocs.stage import (DataReads, DataSource, StageContext, StageSpec, kitti_root_problems,
+from neurocs.utils import seeds
+from neurocs.utils.atomic import atomic_torch_save, atomic_write_text
+from neurocs.data.splits import HOLDOUT_FILE, holdout_text
+from neurocs.data.dataset import KittiDataset, crop_resize, crop_window
+from neurocs.data.labels_h5 import label_file_name
+from neurocs.run.stage import (DataReads, DataSource, StageContext, StageSpec, kitti_root_problems,
                            split_file_problems)
-from neurocs.tb import open_board
-from neurocs.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
+from neurocs.train.tb import open_board
+from neurocs.train.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
 from .data import BatchLoader, CropParams, ImageCache, LabelSet
 from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
-from neurocs.hw import resolve_bf16
+from neurocs.utils.hw import resolve_bf16
 
 from .model import Student, load_pretrained_backbone
 from . import report
@@ -53,7 +53,7 @@ __all__ = ["STAGE", "run", "train_student", "train_step", "evaluate_student", "e
 
 def build_student(sec, device: str = "cpu") -> Student:
     """The student of a stage-3 config; ``bf16: auto`` autocasts to bf16 only where ``device`` has native bf16
-    (neurocs.hw)."""
+    (neurocs.utils.hw)."""
     m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                 decoder_channels=sec.decoder_channels, score_channels=sec.score_channels,
                 bf16=resolve_bf16(sec.bf16, device), backbone_width=sec.backbone_width,
@@ -150,7 +150,7 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
     """A LabelSet of the split's instances with the *exact* NOCS / visible mask of the synthetic world,
     sampled (nearest) at the crop pixel centres of ``crop_window(bbox, enlarge)`` at ``size`` — the windows
     evaluation crops use, so no resampling error enters the reference."""
-    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+    from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     fids, rows, wins, boxes, bboxes, P2s, nocs, masks = [], [], [], [], [], [], [], []
     imgs: dict[str, np.ndarray] = {}
     for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
@@ -249,14 +249,14 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
                   on_progress: ProgressHook | None = None, writers: tuple[MetricsWriter, ...] = ()) -> TrainResult:
     """Train (or resume) the student. val_sets: {prefix: (LabelSet, ImageCache)} evaluated each
     ``val_every`` epochs. on_progress(epoch) runs after each saved epoch (tests raise from it to simulate
-    a kill); writers receive every metrics record (:class:`neurocs.training.TrainingRun`).
+    a kill); writers receive every metrics record (:class:`neurocs.train.training.TrainingRun`).
 
     One loop for one process and for torchrun (``shard.group``): every rank builds only its rows of each
     global batch of ``sec.batch_size`` crops and computes its share of the loss (:class:`ShardLoss`, through
     DistributedDataParallel when there are several ranks). BatchNorm is synchronized (SyncBatchNorm) on
     CUDA; on CPU torch has no SyncBatchNorm, so each rank normalizes over its own rows. Rank 0 alone
     validates and writes checkpoint and metrics; all ranks resume from them."""
-    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+    from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     shard = shard if shard.group else C.Shard()
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seeds.stage3_init_seed(seed))

@@ -25,9 +25,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from neurocs import geometry as geo
-from neurocs.dataset import crop_pixel_centres
-from neurocs.iou import iou_3d
-from neurocs.pnp import solve_pnp_4dof
+from neurocs.data.dataset import crop_pixel_centres
+from neurocs.geometry.iou import iou_3d
+from neurocs.geometry.pnp import solve_pnp_4dof
 
 from .data import Batch
 from .model import StudentPrediction, jacobian_map
@@ -97,7 +97,7 @@ class PnPOptions:
     num_proposals: int = 32
     points_per_proposal: int = 16
     num_iter: int = 10
-    huber_delta: float = 0.01   # normalized units with weights of mean 1 (see neurocs.pnp)
+    huber_delta: float = 0.01   # normalized units with weights of mean 1 (see neurocs.geometry.pnp)
     fg_threshold: float = 0.5   # points with fg_prob above this take part (all, if fewer than min_points)
     min_points: int = 8
 

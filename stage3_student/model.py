@@ -6,8 +6,8 @@ transform used at train and test time, the Jacobian map and :func:`load_student`
 Crops
 -----
 A crop is the object's 2D box ``[x1, y1, x2, y2]`` (jittered while training), enlarged by ``enlarge``
-about its centre into an integer ``window`` (:func:`neurocs.dataset.crop_window`), resampled (stretched,
-not square) to ``S x S`` with :func:`neurocs.dataset.crop_resize` — the transform of the label maps too.
+about its centre into an integer ``window`` (:func:`neurocs.data.dataset.crop_window`), resampled (stretched,
+not square) to ``S x S`` with :func:`neurocs.data.dataset.crop_resize` — the transform of the label maps too.
 With ``mask_context`` the pixels whose centre lies outside the (un-enlarged) box are zeroed. Crops enter
 the network as float RGB in [0, 1], ``[B, 3, S, S]``; ImageNet normalization happens inside the model.
 
@@ -51,9 +51,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from neurocs.dataset import crop_pixel_centres, crop_resize, crop_window
-from neurocs.errors import DamagedFileError
-from neurocs.pnp import jacobian_wrt_t
+from neurocs.data.dataset import crop_pixel_centres, crop_resize, crop_window
+from neurocs.utils.errors import DamagedFileError
+from neurocs.geometry.pnp import jacobian_wrt_t
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "resnet", "load_pretrained_backbone", "StudentPrediction",
            "Student", "load_student", "jacobian_map", "crop_image", "jitter_box", "flip_prediction",
@@ -506,7 +506,7 @@ def jacobian_map(nocs: Tensor, size_lhw: Tensor, yaw: Tensor, t: Tensor, b: Tens
 
     nocs [B, S, S, 3]; size_lhw [B, 3] (l, h, w) metres; yaw [B]; t [B, 3] box centre; b [B, 3] or [3].
     Channels: (du/dtx, du/dtz, dv/dty, dv/dtz) of the unweighted residual ``pi(R_y x + t + b) - p`` with
-    ``x = nocs * size`` (:func:`neurocs.pnp.jacobian_wrt_t`; du/dty = dv/dtx = 0)."""
+    ``x = nocs * size`` (:func:`neurocs.geometry.pnp.jacobian_wrt_t`; du/dty = dv/dtx = 0)."""
     B, S, S2, _ = nocs.shape
     x = (nocs.reshape(B, S * S2, 3) * size_lhw.to(nocs)[:, None, :])
     dt = torch.float64 if nocs.dtype == torch.float64 else torch.float32

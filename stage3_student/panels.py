@@ -13,7 +13,7 @@ import torch
 
 from neurocs import geometry as geo
 from neurocs import viz
-from neurocs.kitti import write_png
+from neurocs.data.kitti import write_png
 
 from .data import CropParams, collate, make_sample
 

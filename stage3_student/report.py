@@ -6,7 +6,7 @@ the exact NOCS on val.
 """
 from __future__ import annotations
 
-from neurocs.reporting import (ReportSection, SectionInput, add_pictures, artifact_link, figure_table, fmt,
+from neurocs.reports.reporting import (ReportSection, SectionInput, add_pictures, artifact_link, figure_table, fmt,
                                learning_curves)
 __all__ = ["section"]
 

@@ -75,7 +75,7 @@ def nocs_error_record(nocs_pred: np.ndarray, fg_prob: np.ndarray, log_sigma: np.
     exact_inst [H, W] of the frame (nearest pixel), inst_id the matched GT row + 1, dims_hwl the GT size.
     Pixels: the exact instance's pixels that the student also calls foreground. Returns a record vector
     (see :data:`RECORD_FIELDS`) or None when no pixel qualifies."""
-    from neurocs.dataset import crop_pixel_centres
+    from neurocs.data.dataset import crop_pixel_centres
     S0, S1 = fg_prob.shape
     uv = crop_pixel_centres(window, (S0, S1)).reshape(S0, S1, 2)
     H, W = exact_inst.shape

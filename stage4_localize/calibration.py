@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs.seeds import crossfit_halves
-from neurocs.stage import StageContext
+from neurocs.utils.seeds import crossfit_halves
+from neurocs.run.stage import StageContext
 from stage4_localize.matching import GTMatch, box_errors
 
 __all__ = ["DEPTH_BINS", "FUSION_PARAMS", "CHI2_1_MEDIAN", "MIN_BIN", "detector_iou_profile", "expected_detector_iou",
@@ -144,7 +144,7 @@ def detector_profiles(sd, gt: GTMatch, sel: np.ndarray | None = None) -> dict:
 def calibrate_detector(ctx: StageContext, split_profile: dict | None, sd, gt: GTMatch | None,
                        split: str) -> DetectorCalibration | None:
     """The detector's calibration for the detections of the evaluated ``split``. ``crossfit``: the split's
-    frames in two seeded halves (``neurocs.seeds.crossfit_halves``), each half's detections calibrated on the
+    frames in two seeded halves (``neurocs.utils.seeds.crossfit_halves``), each half's detections calibrated on the
     other half's errors -- frames the detector did not train on, and never the frames a calibration is
     applied to; a split name: that split's profiles ``split_profile`` (measured once per run, None when it
     could not be)."""

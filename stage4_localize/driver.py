@@ -48,10 +48,10 @@ from pathlib import Path
 
 import numpy as np
 
-from neurocs import kitti
-from neurocs.seeds import crossfit_halves
-from neurocs.splits import read_holdout
-from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec, kitti_root_problems, split_file_problems
+from neurocs.data import kitti
+from neurocs.utils.seeds import crossfit_halves
+from neurocs.data.splits import read_holdout
+from neurocs.run.stage import DataSource, PipelineError, StageContext, StageSpec, kitti_root_problems, split_file_problems
 from stage4_localize import analysis as A
 from stage4_localize import calibration as C
 from stage4_localize import localize as L

@@ -1,6 +1,6 @@
 """Stage 4 pure functions: correspondences, batching, the batched solve, scale fusion, result rows.
 
-Conventions are those of :mod:`neurocs.geometry` and :mod:`neurocs.pnp`: the PnP solves the box
+Conventions are those of :mod:`neurocs.geometry` and :mod:`neurocs.geometry.pnp`: the PnP solves the box
 *centre* ``t`` (camera frame) and the yaw; object points are ``x = o * [l, h, w]`` from NOCS ``o`` and the
 detector's size; image points are normalized with ``K`` of ``P2 = K [I | b]`` and the camera-2 offset
 ``b`` enters the projection.
@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from neurocs import geometry as geo
-from neurocs import kitti
-from neurocs.pnp import solve_pnp_4dof
+from neurocs.data import kitti
+from neurocs.geometry.pnp import solve_pnp_4dof
 
 MIN_POINTS = 8          # a detection with fewer correspondences is not solved (keeps the base box)
 MIN_DEPTH = 0.5         # metres; a solved centre with t_z below this is "behind the camera" (unsolved)
@@ -131,8 +131,8 @@ def crop_correspondences(nocs: np.ndarray, fg_prob: np.ndarray, weight: np.ndarr
     """Correspondences from a crop prediction (the student path).
 
     nocs [S, S, 3], fg_prob [S, S], weight [S, S] over crop ``window`` (x0, y0, x1, y1) resampled to S x S
-    (:func:`neurocs.dataset.crop_resize` pixel-centre convention); points where fg_prob > fg_threshold."""
-    from neurocs.dataset import crop_pixel_centres
+    (:func:`neurocs.data.dataset.crop_resize` pixel-centre convention); points where fg_prob > fg_threshold."""
+    from neurocs.data.dataset import crop_pixel_centres
     S0, S1 = fg_prob.shape
     uv_all = crop_pixel_centres(window, (S0, S1))
     sel = (fg_prob > fg_threshold) & np.isfinite(nocs).all(-1) & np.isfinite(weight) & (weight > 0)

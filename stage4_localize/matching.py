@@ -8,7 +8,7 @@ a box is compared with its GT box (:func:`box_errors`):
 * ``depth_rel``  signed relative depth error of the box centre, ``(z - z_gt) / z_gt``
 * ``lateral``    signed lateral error of the box centre, ``x - x_gt`` (metres, camera frame)
 * ``yaw_err``    ``|wrap(yaw - yaw_gt)|`` in degrees; a *flip* is ``yaw_err > 90``
-* ``iou3d``      3D IoU with the GT box (KITTI convention, :func:`neurocs.iou.iou_3d`)
+* ``iou3d``      3D IoU with the GT box (KITTI convention, :func:`neurocs.geometry.iou.iou_3d`)
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs.iou import iou_3d
+from neurocs.geometry.iou import iou_3d
 from stage4_localize.localize import match_greedy
 
 __all__ = ["GTMatch", "match_split", "box_errors"]

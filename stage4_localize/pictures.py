@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from neurocs import kitti
+from neurocs.data import kitti
 from neurocs import viz
 from stage4_localize import localize as L
 

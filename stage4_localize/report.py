@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from neurocs.reporting import ReportSection, SectionInput, add_pictures, artifact_link, fmt
+from neurocs.reports.reporting import ReportSection, SectionInput, add_pictures, artifact_link, fmt
 
 __all__ = ["section", "collect_variants", "headline", "limit_sentence", "variants_table"]
 
@@ -303,7 +303,7 @@ def section(inp: SectionInput) -> ReportSection:
         label_cm, student_cm = inp.figures.get("label_nocs_cm"), inp.figures.get("student_nocs_cm")
         hl, head = headline(variants[split], s.metrics.get("primary"), label_cm, student_cm, s.json("analysis.json"))
         head["split"] = split
-        head["label_cm"], head["student_cm"] = label_cm, student_cm      # NOCS error vs exact (neurocs.results)
+        head["label_cm"], head["student_cm"] = label_cm, student_cm      # NOCS error vs exact (neurocs.reports.results)
         out.headline = [f"Car AP40 at IoU 0.7, 3D Moderate, split `{split}`:", ""] + [f"- {h}" for h in hl] + [""]
         out.headline_figures = head
     return out

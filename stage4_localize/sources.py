@@ -18,13 +18,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from neurocs import collective as D
+from neurocs.train import collective as D
 from neurocs import geometry as geo
-from neurocs import kitti
-from neurocs.dataset import KittiDataset
-from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
-from neurocs.seeds import stage4_solve_seed
-from neurocs.stage import PipelineError, StageContext
+from neurocs.data import kitti
+from neurocs.data.dataset import KittiDataset
+from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+from neurocs.utils.seeds import stage4_solve_seed
+from neurocs.run.stage import PipelineError, StageContext
 from stage4_localize import analysis as A
 from stage4_localize import localize as L
 from stage4_localize.matching import GTMatch, match_split

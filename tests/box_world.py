@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs import kitti
-from neurocs.dataset import crop_pixel_centres, crop_window
-from neurocs.labels_h5 import create_label_file, mark_complete
+from neurocs.data import kitti
+from neurocs.data.dataset import crop_pixel_centres, crop_window
+from neurocs.data.labels_h5 import create_label_file, mark_complete
 
 
 @dataclass
@@ -145,7 +145,7 @@ def write_label_h5(path: Path, root: Path, world: dict, fids, split: str, map_si
         for r in range(len(L)):
             items.append((fid, r, L, cars, P2, img))
     f = create_label_file(path, len(items), map_size, split, "exact", "exact: analytic box world")
-    from neurocs.dataset import crop_resize
+    from neurocs.data.dataset import crop_resize
     for i, (fid, r, L, cars, P2, img) in enumerate(items):
         win = crop_window(L.bbox[r], enlarge)
         nocs, ids, _ = render_uv(crop_pixel_centres(win, (map_size, map_size)), P2, cars)
@@ -175,7 +175,7 @@ def write_exact_label_h5_from_world(path: Path, root: Path, split: str, dataset_
     per instance, KittiDataset.frame_instances gives the native-resolution exact maps over the window,
     resized (nearest) to map_size x map_size. Stands in for stage 2 when testing stage 3."""
     from tqdm import tqdm
-    from neurocs.dataset import KittiDataset, crop_resize
+    from neurocs.data.dataset import KittiDataset, crop_resize
     ds = KittiDataset(root, split, dataset_cfg, load_lidar=False, load_depth=False, synthetic=True)
     views = []
     for fid in tqdm(ds.frame_ids, desc=f"exact labels {split}", disable=not progress):

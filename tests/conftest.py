@@ -32,7 +32,7 @@ def tiny_run(tmp_path_factory):
     ``NEUROCS_TINY_RUN=DIR`` runs it in DIR instead (its published stages are reused): how the quality floors
     were shown to fail for a broken stage (README, "Quality floors")."""
     from click.testing import CliRunner
-    from neurocs.cli import main
+    from neurocs.run.cli import main
     tmp = Path(os.environ["NEUROCS_TINY_RUN"]) if os.environ.get("NEUROCS_TINY_RUN") else tmp_path_factory.mktemp("e2e")
     r = CliRunner().invoke(main, tiny_args(tmp) + ["run", "--stages", "all"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
@@ -53,9 +53,9 @@ def tiny_world(tmp_path_factory):
 
 @pytest.fixture
 def kins_parses(monkeypatch) -> list:
-    """The paths neurocs.kins parses during the test (its parse function wrapped: how the tests see that a
+    """The paths neurocs.data.kins parses during the test (its parse function wrapped: how the tests see that a
     KINS json is parsed once per process)."""
-    from neurocs import kins
+    from neurocs.data import kins
     parsed, parse = [], kins.parse_kins
     monkeypatch.setattr(kins, "parse_kins", lambda path: parsed.append(path) or parse(path))
     return parsed

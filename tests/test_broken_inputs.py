@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neurocs import kitti
-from neurocs.labels_h5 import LabelFileError, open_label_file
+from neurocs.data import kitti
+from neurocs.data.labels_h5 import LabelFileError, open_label_file
 
 D = Path(__file__).parent / "broken_inputs"
 
@@ -71,7 +71,7 @@ def _eval_pair(tmp_path, label_file, result_file, **kw):
 
 def _cli(args):
     from click.testing import CliRunner
-    from neurocs.cli import main
+    from neurocs.run.cli import main
     return CliRunner().invoke(main, args)
 
 
@@ -146,7 +146,7 @@ def test_missing_results_empty_split_and_wrong_folder(tmp_path):
 
 def test_ap40_quantisation_note():
     from neurocs.evaluation import format_table, quantisation_note
-    from neurocs.kitti import Labels
+    from neurocs.data.kitti import Labels
 
     def world(n):
         one = dict(truncated=[0], occluded=[0], alpha=[0.1], bbox=[[100, 100, 200, 200]], dims=[[1.5, 1.6, 4]],
@@ -165,7 +165,7 @@ def test_ap40_quantisation_note():
 # ------------------------------------------------------------------------------------------ issue 15: label HDF5
 
 def _label_h5(path, n=4, S=16):
-    from neurocs.labels_h5 import create_label_file, mark_complete
+    from neurocs.data.labels_h5 import create_label_file, mark_complete
     f = create_label_file(path, n, S, "train", "k", "")
     f["frame_id"][:] = [b"%06d" % i for i in range(n)]
     f["nocs"][:] = np.random.default_rng(0).random((n, S, S, 3)).astype(np.float16)
@@ -193,7 +193,7 @@ def test_hdf5_held_open_by_a_writer_says_in_use(tmp_path):
 
 def test_hdf5_zeroed_block_names_file_and_instance(tmp_path):
     import h5py
-    from neurocs.labels_h5 import read_instance
+    from neurocs.data.labels_h5 import read_instance
     p = tmp_path / "labels_train.h5"
     _label_h5(p)
     with h5py.File(p, "r") as f:

@@ -8,9 +8,9 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from neurocs.cli import main
-from neurocs.config import ConfigError, load_config
-from neurocs.pipeline import PipelineError, parse_stage_selection
+from neurocs.run.cli import main
+from neurocs.run.config import ConfigError, load_config
+from neurocs.run.pipeline import PipelineError, parse_stage_selection
 
 D = Path(__file__).parent / "broken_inputs"
 

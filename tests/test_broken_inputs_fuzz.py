@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from neurocs.evaluation import evaluate_dirs
-from neurocs.kitti import KittiFormatError, Labels, format_label_rows
+from neurocs.data.kitti import KittiFormatError, Labels, format_label_rows
 
 N_CASES = 600
 SEED = 15
@@ -212,7 +212,7 @@ def _mutate_config(text: str, rng) -> tuple[str, int | None]:
 def test_fuzzed_config_files(tmp_path, source):
     """Property: a mutated config loads, or raises ConfigError naming the file (and, for a key given twice,
     the line); never another exception."""
-    from neurocs.config import ConfigError, load_config
+    from neurocs.run.config import ConfigError, load_config
     text = (REPO / source).read_text()
     rng = np.random.default_rng(SEED + 24)
     path = tmp_path / "c.yaml"
@@ -241,7 +241,7 @@ N_KINS_CASES = 400
 
 
 def _clean_kins(path):
-    from neurocs.kins import rle_encode, write_kins_json
+    from neurocs.data.kins import rle_encode, write_kins_json
     frames = []
     for f in range(3):
         masks = []
@@ -304,7 +304,7 @@ def _mutate_kins(data: dict, rng) -> bytes:
 def test_fuzzed_kins_json(tmp_path):
     """Property: a mutated KINS json is read (and every frame's masks decode to the image size and match
     label rows), or a KinsFormatError names the file; never another exception."""
-    from neurocs.kins import KinsFormatError, match_frame, parse_kins
+    from neurocs.data.kins import KinsFormatError, match_frame, parse_kins
     clean = _clean_kins(tmp_path / "clean.json")
     rng = np.random.default_rng(SEED + 2400)
     path = tmp_path / "k.json"

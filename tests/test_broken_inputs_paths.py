@@ -6,8 +6,8 @@ import os
 import pytest
 from click.testing import CliRunner
 
-from neurocs.cli import main
-from neurocs.config import load_config
+from neurocs.run.cli import main
+from neurocs.run.config import load_config
 from neurocs.synth import generate_world
 from neurocs.synth.world import PARTIAL_MARKER, WorldPathError
 

@@ -1,4 +1,4 @@
-"""The cache key as it is today (neurocs/pipeline.py, neurocs/config.py): what ``kitti_identity`` reads
+"""The cache key as it is today (neurocs/run/pipeline.py, neurocs/run/config.py): what ``kitti_identity`` reads
 (the root's path, the train / val split files' contents, the dataset section) and what ``stage_keys``
 hashes per stage (its section, its inputs' keys, the data identity, the dataset section, run.seed). Each
 input is changed alone and must change the key; settings outside the key must not."""
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from neurocs.config import config_hash, load_config
-from neurocs.pipeline import discover_stages, kitti_identity, stage_keys
+from neurocs.run.config import config_hash, load_config
+from neurocs.run.pipeline import discover_stages, kitti_identity, stage_keys
 
 STAGES = ("stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
 
@@ -126,7 +126,7 @@ def test_config_hash_is_a_hash_of_plain_data():
 def test_stage_keys_hash_the_stage_name_and_refuse_a_later_input():
     """Two stages with the same section and no inputs still get their own keys (the name is hashed); a stage
     reading one that is not before it is an error naming both."""
-    from neurocs.pipeline import PipelineError, StageSpec
+    from neurocs.run.pipeline import PipelineError, StageSpec
     cfg = load_config(None, [])
     run = lambda ctx: {}
     twins = {"a": StageSpec("a", 1, "stage3", lambda c: (), run), "b": StageSpec("b", 2, "stage3", lambda c: (), run)}

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from neurocs.config import load_config
-from neurocs.kins import write_kins_json
-from neurocs.pipeline import (DataSource, PipelineError, data_identity, detections_identity, discover_stages,
+from neurocs.run.config import load_config
+from neurocs.data.kins import write_kins_json
+from neurocs.run.pipeline import (DataSource, PipelineError, data_identity, detections_identity, discover_stages,
                               pipeline_status, prepare_data, run_pipeline, stage_data_inputs, stage_keys)
 
 S1, S2, S3, S4 = "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize"
@@ -278,7 +278,7 @@ def test_manifest_without_file_records_is_unverified_and_made_again(published):
 
 def test_failed_manifest_write_leaves_the_work_resumable(published, monkeypatch):
     import errno
-    from neurocs import cache
+    from neurocs.run import cache
     cfg, stages, data, calls, art = published
 
     def full(path, text):
@@ -292,7 +292,7 @@ def test_failed_manifest_write_leaves_the_work_resumable(published, monkeypatch)
 
 def test_real_stage_loaders_name_a_truncated_model(tmp_path):
     import torch
-    from neurocs.errors import DamagedFileError
+    from neurocs.utils.errors import DamagedFileError
     from stage1_shape.checkpoint import load_shape_model
     from stage3_student.model import load_student
     p = tmp_path / "model.pt"

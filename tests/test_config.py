@@ -3,7 +3,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from neurocs.config import ConfigError, PipelineConfig, describe_fields, dump_config, load_config
+from neurocs.run.config import ConfigError, PipelineConfig, describe_fields, dump_config, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 

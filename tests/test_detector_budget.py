@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from neurocs import geometry as G
-from neurocs import kitti as K
+from neurocs.data import kitti as K
 from neurocs.configs.synth import DetectorNoiseConfig, SynthConfig
 from neurocs.synth import budget as B
 from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib
@@ -216,8 +216,8 @@ def test_another_detector_writes_beside_the_world_and_leaves_it_byte_identical(s
 
 
 def test_a_new_detector_changes_only_the_keys_of_stages_that_read_detections():
-    from neurocs.config import load_config
-    from neurocs.pipeline import detections_identity, discover_stages, stage_keys
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import detections_identity, discover_stages, stage_keys
     cfg = load_config(None, [])
     other = load_config(None, ["synth.detector.center_px_std=9.0"])
     stages = discover_stages()

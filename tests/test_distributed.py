@@ -1,4 +1,4 @@
-"""Scaling out (neurocs.collective, neurocs.launch, the neurocs.distributed worker): DDP training of stages 1 and 3, frame shards of stages 2 and 4.
+"""Scaling out (neurocs.train.collective, neurocs.run.launch, the neurocs.run.distributed worker): DDP training of stages 1 and 3, frame shards of stages 2 and 4.
 
 Multi-process tests start real processes with torchrun's environment variables (RANK, WORLD_SIZE,
 LOCAL_RANK, MASTER_ADDR=127.0.0.1, a free MASTER_PORT) and join a gloo group over loopback; the worker is
@@ -35,11 +35,11 @@ REPO = HERE.parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from neurocs import collective as D  # noqa: E402
-from neurocs import seeds  # noqa: E402
-from neurocs.config import load_config  # noqa: E402
-from neurocs.launch import torchrun_command  # noqa: E402
-from neurocs.pipeline import DataSource, StageContext  # noqa: E402
+from neurocs.train import collective as D  # noqa: E402
+from neurocs.utils import seeds  # noqa: E402
+from neurocs.run.config import load_config  # noqa: E402
+from neurocs.run.launch import torchrun_command  # noqa: E402
+from neurocs.run.pipeline import DataSource, StageContext  # noqa: E402
 
 # The tiny stage-1 configuration of tests/test_stage1_driver.py, with 4 instances per step (2 per rank).
 TINY1 = ["stage1.levels=[4, 8]", "stage1.num_bases=2", "stage1.hidden=16", "stage1.encoder_width=8",
@@ -161,7 +161,7 @@ def test_shard_range_tiles_in_order():
 
 
 def test_process_threads_share_the_cores_of_a_node(monkeypatch):
-    from neurocs.collective import Shard, process_threads
+    from neurocs.train.collective import Shard, process_threads
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
     assert process_threads(2, Shard()) == 2                      # not under torchrun: the whole count
     assert process_threads(2, Shard(0, 2, True)) == 1            # 2 threads shared by 2 processes
@@ -177,7 +177,7 @@ def test_apply_threads_sets_torch_numba_and_opencv():
     pytest.importorskip("numba")
     code = ("import numpy as np, torch, cv2, numba\n"
             "torch.get_num_threads()\n"
-            "from neurocs.collective import apply_threads\n"
+            "from neurocs.train.collective import apply_threads\n"
             "apply_threads(1)\n"
             "f = numba.njit(parallel=True)(lambda a: a.sum())\n"
             "assert f(np.ones(64)) == 64.0\n"
@@ -190,9 +190,9 @@ def test_apply_threads_sets_torch_numba_and_opencv():
 
 def test_torchrun_command_and_print_command(tmp_path):
     from click.testing import CliRunner
-    from neurocs.cli import main
+    from neurocs.run.cli import main
     cmd = torchrun_command(4, ["run", "--stages", "1"])
-    assert cmd == ["torchrun", "--standalone", "--nnodes=1", "--nproc_per_node=4", "-m", "neurocs.distributed",
+    assert cmd == ["torchrun", "--standalone", "--nnodes=1", "--nproc_per_node=4", "-m", "neurocs.run.distributed",
                    "run", "--stages", "1"]
     multi = torchrun_command(8, ["run"], nnodes=2, rdzv_endpoint="node0:29400")
     assert "--nnodes=2" in multi and "--rdzv_endpoint=node0:29400" in multi and "--rdzv_backend=c10d" in multi
@@ -203,7 +203,7 @@ def test_torchrun_command_and_print_command(tmp_path):
     r = CliRunner().invoke(main, ["--config", str(cfg), "--set", "stage1.steps=5", "run", "--stages", "1",
                                   "--nproc", "2", "--print-command", "--set", "run.seed=3"])
     assert r.exit_code == 0, r.output
-    assert r.output.strip() == (f"torchrun --standalone --nnodes=1 --nproc_per_node=2 -m neurocs.distributed "
+    assert r.output.strip() == (f"torchrun --standalone --nnodes=1 --nproc_per_node=2 -m neurocs.run.distributed "
                                 f"--config {cfg.resolve()} --set stage1.steps=5 run --stages 1 --set run.seed=3")
 
 
@@ -240,7 +240,7 @@ def test_stage1_one_process_step_equals_the_reference_and_two_shares_sum_to_it(w
     bit; the shares of a world of two (computed here in one process, no DDP) sum to the same terms."""
     from stage1_shape import driver as S1
     from stage1_shape import train as T
-    from neurocs.dataset import KittiDataset
+    from neurocs.data.dataset import KittiDataset
     cfg = load_config(None, TINY1)
     sec = cfg.stage1
     ds = KittiDataset(world, "train", cfg.dataset, load_lidar=False, load_depth=False, synthetic=True)
@@ -443,7 +443,7 @@ def test_stage2_shards_merge_to_the_unsharded_file(world, shape_model, tmp_path)
 def test_pipeline_shards_keep_the_key_and_publish_once(world, tmp_path):
     """run_pipeline with independent shards publishes nothing; the merging run publishes the same artifact
     (same key) as an unsharded run. (Lidar labels: no stage 1 needed.)"""
-    from neurocs.pipeline import run_pipeline
+    from neurocs.run.pipeline import run_pipeline
     base = [f"run.runs_dir={tmp_path / 'runs'}", f"dataset.root={world.parent}", "synth.frames=4",
             "stage2.label_source=lidar", *TINY2]
     cfg_a = load_config(None, base + ["run.name=a"])
@@ -463,11 +463,11 @@ def test_pipeline_shards_keep_the_key_and_publish_once(world, tmp_path):
 def test_cli_nproc_launches_torchrun_and_publishes_the_same_artifact(world, tmp_path):
     """`neurocs-pipeline run --stages 2 --nproc 2` spawns torchrun; rank 0 publishes under the key of an
     unsharded run (the key does not depend on the number of processes) the same label files."""
-    from neurocs.pipeline import run_pipeline
+    from neurocs.run.pipeline import run_pipeline
     base = [f"run.runs_dir={tmp_path / 'runs'}", f"dataset.root={world.parent}", "synth.frames=4",
             "stage2.label_source=lidar", "run.num_threads=1", *TINY2]
     ra = run_pipeline(load_config(None, base + ["run.name=a"]), "2", log=lambda s: None)
-    args = [sys.executable, "-m", "neurocs.cli"]
+    args = [sys.executable, "-m", "neurocs.run.cli"]
     for ov in base + ["run.name=b"]:
         args += ["--set", ov]
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -16,11 +16,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from neurocs.cli import main
+from neurocs.run.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"
-CLI = [sys.executable, "-m", "neurocs.cli"]
+CLI = [sys.executable, "-m", "neurocs.run.cli"]
 
 
 def _args(tmp: Path, runs: str = "runs") -> list[str]:
@@ -33,8 +33,8 @@ def _args(tmp: Path, runs: str = "runs") -> list[str]:
 
 def _artifact(tmp: Path, stage: str, runs: str = "runs") -> Path:
     """The published artifact of the tiny config's own key (other tests add artifacts of other keys)."""
-    from neurocs.config import load_config
-    from neurocs.pipeline import pipeline_status
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import pipeline_status
     cfg = load_config(TINY, [f"run.runs_dir={tmp / runs}", f"dataset.root={tmp / 'data'}", "run.progress=false"])
     key = {s.name: s.key for s in pipeline_status(cfg)}[stage]
     path = tmp / runs / "tiny" / stage / key
@@ -218,12 +218,12 @@ def test_ablate_reuses_the_run_and_reads_each_rows_own_artifacts(tiny_run):
 # 15 % (0-epoch: 49 %) and yaw error 16 deg (0-epoch: 67 deg); pnp_fusion_ivw 7.1 vs base 7.9.
 
 def _tiny_cfg(tmp: Path):
-    from neurocs.config import load_config
+    from neurocs.run.config import load_config
     return load_config(TINY, [f"run.runs_dir={tmp / 'runs'}", f"dataset.root={tmp / 'data'}", "run.progress=false"])
 
 
 def _world(tmp: Path) -> Path:
-    from neurocs.pipeline import data_identity
+    from neurocs.run.pipeline import data_identity
     return tmp / "data" / data_identity(_tiny_cfg(tmp))
 
 
@@ -257,7 +257,7 @@ def test_floor_stage3_student(tiny_run):
     (o = 0, measured here on the same val instances)."""
     tmp, _ = tiny_run
     m3 = json.loads((_artifact(tmp, "stage3_student") / "manifest.json").read_text())["metrics"]
-    from neurocs.dataset import KittiDataset
+    from neurocs.data.dataset import KittiDataset
     cfg = _tiny_cfg(tmp)
     ds = KittiDataset(_world(tmp), "val", cfg.dataset, load_lidar=False, load_depth=False)
     zero = []
@@ -284,7 +284,7 @@ def _own_box_errors(world: Path, work: Path, variant: str, split: str = "val") -
     (greedy 2D IoU >= 0.5): how many, the median |z - z_gt| / z_gt and the median |yaw error| (degrees),
     read from the result files against the label files."""
     from neurocs import geometry as geo
-    from neurocs import kitti
+    from neurocs.data import kitti
     from stage4_localize.localize import match_greedy
     dz, dyaw, n_own, n = [], [], 0, 0
     for fid in kitti.read_split(world / "ImageSets" / f"{split}.txt"):
@@ -311,7 +311,7 @@ def untrained_stage4(tiny_run):
     """Stage 4 of the tiny run with a student trained for 0 epochs: stage 3's initial model (its seed, its
     architecture), the trained student's held-out frames; the stage-4 driver on the same data and config."""
     import shutil
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.run.pipeline import DataSource, StageContext
     from stage3_student.driver import build_student
     from stage4_localize import driver as D4
     tmp, _ = tiny_run
@@ -320,7 +320,7 @@ def untrained_stage4(tiny_run):
     shutil.rmtree(art, ignore_errors=True)
     shutil.rmtree(work, ignore_errors=True)           # (a reused NEUROCS_TINY_RUN folder)
     art.mkdir()
-    from neurocs import seeds
+    from neurocs.utils import seeds
     torch.manual_seed(seeds.stage3_init_seed(cfg.run.seed))   # as stage 3 does before building its model
     torch.save(build_student(cfg.stage3, "cpu").checkpoint(), art / "model.pt")
     shutil.copy(_artifact(tmp, "stage3_student") / "holdout_frames.txt", art / "holdout_frames.txt")

@@ -3,7 +3,7 @@ per-frame Python transcription of the port's algorithm that the fast path must m
 official port's own AP values on an in-tree fixture (tests/fixtures/kitti_eval, scripts/kitti_port_fixture.py).
 
 The devkit's constants are written here, not imported from the code under test: a changed threshold in
-neurocs.difficulty / neurocs.evaluation fails the constant test and every comparison with the reference."""
+neurocs.data.difficulty / neurocs.evaluation fails the constant test and every comparison with the reference."""
 import json
 import math
 import warnings
@@ -14,8 +14,8 @@ import pytest
 
 from neurocs import evaluation as E
 from neurocs.evaluation import EvalResult, evaluate, evaluate_dirs, format_table, min_overlaps_for, plot_pr_curves
-from neurocs.iou import bev_boxes_from_kitti, bev_iou_reference, iou_3d_reference
-from neurocs.kitti import Labels, read_label, write_label
+from neurocs.geometry.iou import bev_boxes_from_kitti, bev_iou_reference, iou_3d_reference
+from neurocs.data.kitti import Labels, read_label, write_label
 
 # The KITTI devkit (kitti_object_eval_python/eval.py: clean_data and get_official_eval_result, as in
 # second.pytorch / OpenPCDet / mmdetection3d; the C++ evaluate_object_3d_offline.cpp has the same values):
@@ -43,7 +43,7 @@ def _devkit_overlaps(cls: str) -> dict:
 
 
 def test_constants_are_the_devkits():
-    from neurocs import difficulty
+    from neurocs.data import difficulty
     for mod in (difficulty, E):
         assert tuple(mod.MIN_HEIGHT) == MIN_HEIGHT and tuple(mod.MAX_OCCLUSION) == MAX_OCCLUSION
         assert tuple(mod.MAX_TRUNCATION) == MAX_TRUNCATION

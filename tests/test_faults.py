@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from neurocs.cli import main
-from neurocs.config import ConfigError, load_config
+from neurocs.run.cli import main
+from neurocs.run.config import ConfigError, load_config
 
 D = Path(__file__).parent / "broken_inputs"
 REPO = Path(__file__).resolve().parents[1]
@@ -98,7 +98,7 @@ def test_eval_never_replaces_a_file_it_did_not_write(tmp_path):
 
 def _label_h5(path, n=2, S=16):
     """A complete label file whose instances have points (occupancy and mask set, a car-sized box)."""
-    from neurocs.labels_h5 import create_label_file, mark_complete
+    from neurocs.data.labels_h5 import create_label_file, mark_complete
     f = create_label_file(path, n, S, "train", "k", "")
     f["frame_id"][:] = [b"%06d" % i for i in range(n)]
     f["nocs"][:] = np.random.default_rng(0).uniform(-0.5, 0.5, (n, S, S, 3)).astype(np.float16)
@@ -125,7 +125,7 @@ def test_inspect_out_never_replaces_a_users_file(tmp_path):
 
 
 def test_inspect_checks_a_file_of_an_artifact_against_its_manifest(tmp_path):
-    from neurocs.cache import file_records
+    from neurocs.run.cache import file_records
     art = tmp_path / "runs" / "r" / "stage2_labels" / "abc"
     art.mkdir(parents=True)
     _label_h5(art / "labels_train.h5")
@@ -139,9 +139,9 @@ def test_inspect_checks_a_file_of_an_artifact_against_its_manifest(tmp_path):
 
 
 def test_ablate_replaces_only_its_own_tables(tmp_path):
-    from neurocs.ablate import write_results, written_by_ablate
-    from neurocs.errors import OutputExistsError
-    from neurocs.paths import claim_outputs
+    from neurocs.run.ablate import write_results, written_by_ablate
+    from neurocs.utils.errors import OutputExistsError
+    from neurocs.run.paths import claim_outputs
     out = tmp_path / "abl"
     write_results({"M": {"title": "t", "pnp": 1.0, "pnp_fusion": 2.0, "base": 0.5, "oracle_pnp_fusion": 3.0}}, out)
     claim_outputs([out.with_suffix(".json"), out.with_suffix(".md")], False, written_by_ablate)   # ours: fine
@@ -289,7 +289,7 @@ def test_synth_streams_frames_with_bounded_memory(tmp_path, monkeypatch):
 
 def test_atomic_writes_name_the_file_on_a_full_disk(tmp_path, monkeypatch):
     import torch
-    from neurocs.atomic import atomic_torch_save, atomic_write_text
+    from neurocs.utils.atomic import atomic_torch_save, atomic_write_text
     target = tmp_path / "runs" / "checkpoint.pt"
 
     def torch_full(obj, f):
@@ -310,7 +310,7 @@ def test_atomic_writes_name_the_file_on_a_full_disk(tmp_path, monkeypatch):
 
 
 def test_cli_names_path_and_fix_for_os_errors():
-    from neurocs.errors import os_error_message
+    from neurocs.utils.errors import os_error_message
     assert os_error_message(OSError(errno.ENOSPC, "No space left on device", "/r/x.pt")) == (
         "/r/x.pt: No space left on device: free space there (or write elsewhere) and run again")
     assert os_error_message(OSError(errno.EROFS, "Read-only file system", "/m")) == (
@@ -326,8 +326,8 @@ def tiny2(tmp_path_factory):
             "--set", "synth.workers=1", "--set", "stage1.steps=2", "--set", "stage1.checkpoint_every=1",
             "--set", "stage1.eval_instances=1", "--set", "stage1.preview_instances=1",
             "--set", "stage1.mesh_instances=0"]
-    from neurocs.pipeline import prepare_data
-    from neurocs.config import load_config as lc
+    from neurocs.run.pipeline import prepare_data
+    from neurocs.run.config import load_config as lc
     prepare_data(lc(args[1], [a for a in args[3::2]]), progress=False)
     return tmp, args
 
@@ -353,7 +353,7 @@ def test_half_written_checkpoint_is_one_line(tiny2):
     tmp, args = tiny2
     parts = list((tmp / "runs" / "tiny" / "stage1_shape").glob(".*.partial"))
     if not parts:                                  # the full-disk test may not have run first
-        from neurocs.pipeline import discover_stages, stage_keys, data_identity, detections_identity
+        from neurocs.run.pipeline import discover_stages, stage_keys, data_identity, detections_identity
         cfg = load_config(args[1], args[3::2])
         key = stage_keys(cfg, discover_stages(), data_identity(cfg), detections_identity(cfg))["stage1_shape"]
         parts = [tmp / "runs" / "tiny" / "stage1_shape" / f".{key}.partial"]

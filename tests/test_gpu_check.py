@@ -66,13 +66,13 @@ def test_compare_flags_what_is_out_of_tolerance():
 
 
 def test_gpu_check_reads_every_figure_from_the_reports_summary(tiny_run):
-    """The comparison reads the tiny run's summary.json (neurocs.report): every figure must be there."""
+    """The comparison reads the tiny run's summary.json (neurocs.reports.report): every figure must be there."""
     g = _gpu_check_module()
     tmp, _ = tiny_run
     summary_path = tmp / "runs" / "tiny" / "summary.json"
     if not summary_path.exists():                               # tests/test_report.py may not have run yet
-        from neurocs.config import load_config
-        from neurocs.report import write_report
+        from neurocs.run.config import load_config
+        from neurocs.reports.report import write_report
         write_report(load_config(REPO / "configs" / "tiny.yaml", [f"run.runs_dir={tmp / 'runs'}",
                                                                   f"dataset.root={tmp / 'data'}"]))
     figs = g.figures(json.loads(summary_path.read_text()))

@@ -1,10 +1,10 @@
-"""neurocs.hw (native bf16 detection) and the stage-3 NOCS loss kinds: hand-computed cases."""
+"""neurocs.utils.hw (native bf16 detection) and the stage-3 NOCS loss kinds: hand-computed cases."""
 from __future__ import annotations
 
 import pytest
 import torch
 
-from neurocs import hw
+from neurocs.utils import hw
 from stage3_student.losses import SMOOTH_L1_BETA, nocs_loss
 
 AMX = "processor\t: 0\nflags\t\t: fpu sse avx512f amx_bf16 amx_tile\n"
@@ -23,7 +23,7 @@ def test_native_bf16_from_cpu_flags():
 
 
 def test_bf16_auto_is_a_valid_config_value():
-    from neurocs.config import ConfigError, load_config
+    from neurocs.run.config import ConfigError, load_config
     assert load_config(None, ["stage3.bf16=auto"]).stage3.bf16 == "auto"
     assert load_config(None, ["stage3.bf16=true"]).stage3.bf16 is True
     with pytest.raises(ConfigError):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from neurocs.geometry import boxes_to_corners_cam
-from neurocs.iou import (bev_boxes_from_kitti, bev_corners, bev_intersection, bev_iou, bev_iou_reference,
+from neurocs.geometry.iou import (bev_boxes_from_kitti, bev_corners, bev_intersection, bev_iou, bev_iou_reference,
                          bev_overlap_blocks, iou_3d, iou_3d_reference, overlap_3d_blocks, vertical_overlap,
                          boxes7_from_kitti)
 

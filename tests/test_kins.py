@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from neurocs import kins, kitti
+from neurocs.data import kins, kitti
 
 H, W = 40, 60
 

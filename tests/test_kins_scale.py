@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neurocs import kins, kitti
+from neurocs.data import kins, kitti
 from neurocs.configs.run import DatasetConfig
-from neurocs.dataset import KittiDataset
+from neurocs.data.dataset import KittiDataset
 
 IMAGE_H, IMAGE_W = 375, 1242
 P2 = np.array([[721.5377, 0, 609.5593, 44.85728], [0, 721.5377, 172.854, 0.2163791], [0, 0, 1, 0.002745884]])
@@ -143,7 +143,7 @@ def test_scale_counts_exact_and_parsed_once(tmp_path, generation, monkeypatch, k
         assert c[k] == truth[k], (k, c[k], truth[k])
     assert c["frames"] == 90 and c["frames_in_json"] == 84
     # the other splits and every frame read reuse the parsed file: json is never parsed again
-    import neurocs.kins as K
+    import neurocs.data.kins as K
     monkeypatch.setattr(K.json, "load", lambda *a, **k: pytest.fail("KINS json parsed a second time"))
     got = 0
     for split in ("train", "val"):
@@ -192,8 +192,8 @@ def test_scale_wrong_frame_link_stops_with_the_file_named(tmp_path):
 
 def test_stage1_metrics_hold_the_mask_counts(tmp_path):
     """A tiny stage-1 run on a generated KINS root writes the train split's mask counts into its metrics."""
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, StageContext
     from stage1_shape.driver import run
     make_kins_root(tmp_path / "k", n_images=16, drop_frames=2, vertices=8)
     kins.clear_cache()

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from neurocs import geometry as g
-from neurocs import kins, kitti
-from neurocs.dataset import KittiDataset, crop_pixel_centres, crop_resize, crop_window, kitti_difficulty
+from neurocs.data import kins, kitti
+from neurocs.data.dataset import KittiDataset, crop_pixel_centres, crop_resize, crop_window, kitti_difficulty
 
 LINE = "Car 0.00 0 -1.67 657.39 190.13 700.07 223.39 1.41 1.58 4.36 3.18 2.27 34.38 -1.58"
 
@@ -193,7 +193,7 @@ def test_fixture_dataset_frames_and_instances(kitti_fixture, tmp_path):
 
 
 def test_resample_map_matches_direct_crop():
-    from neurocs.dataset import resample_map
+    from neurocs.data.dataset import resample_map
     yy, xx = np.mgrid[0:100, 0:120].astype(np.float32)
     img = np.stack([xx, yy], -1)                                 # value = image coordinates
     map_win = (20, 10, 84, 74)

@@ -2,7 +2,7 @@ import h5py
 import numpy as np
 import pytest
 
-from neurocs import labels_h5 as L
+from neurocs.data import labels_h5 as L
 
 
 def _write(path, n=3, S=8, complete=True):

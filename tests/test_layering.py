@@ -7,8 +7,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
-TOP = {"neurocs.cli", "neurocs.distributed", "neurocs.ablate", "neurocs.report"}     # entry points, experiments
+TOP = {"neurocs.run.cli", "neurocs.run.distributed", "neurocs.run.ablate", "neurocs.reports.report"}     # entry points, experiments
 # what a stage may import of an earlier stage: the model definition it loads (and its renderer)
+# the core's subpackages, bottom (1) to top (docs/DESIGN.md §3); the root package (__version__) is below all
+LAYERS = {"neurocs": 0, "utils": 1, "geometry": 2, "configs": 2, "data": 3, "viz": 3, "evaluation": 4,
+          "synth": 5, "train": 5, "run": 6, "reports": 7}
 EARLIER_STAGE_OK = {"stage2_labels": {"stage1_shape.checkpoint", "stage1_shape.model", "stage1_shape.render",
                                       "stage1_shape.encoder_input"},
                     "stage4_localize": {"stage3_student.model"}}
@@ -99,24 +102,42 @@ def test_no_module_imports_a_layer_above_it():
                 bad.append(f"{m} -> {d}: the core imports no stage (stages are found through entry points)")
             if d in TOP and m not in TOP:
                 bad.append(f"{m} -> {d}: only the top layer imports the CLI, the worker, ablate and report")
-            if d == "neurocs.pipeline" and m not in TOP:
-                bad.append(f"{m} -> {d}: stages and the core below the pipeline use neurocs.stage, not the pipeline")
+            if d == "neurocs.run.pipeline" and m not in TOP:
+                bad.append(f"{m} -> {d}: stages and the core below the pipeline use neurocs.run.stage, not the pipeline")
             if _stage(m) and _stage(d) and _stage(m) != _stage(d):
                 if _stage(d) > _stage(m) or d not in EARLIER_STAGE_OK.get(_stage(m), set()):
                     bad.append(f"{m} -> {d}: a stage imports only the model definition of an earlier stage")
-    for leaf, allowed in (("neurocs.collective", set()), ("neurocs.stage", {"neurocs.collective", "neurocs.config"}),
-                          ("neurocs.training", {"neurocs.collective", "neurocs.atomic", "neurocs.errors"}),
-                          ("neurocs.errors", set())):
+    for leaf, allowed in (("neurocs.train.collective", set()), ("neurocs.run.stage", {"neurocs.train.collective", "neurocs.run.config"}),
+                          ("neurocs.train.training", {"neurocs.train.collective", "neurocs.utils.atomic", "neurocs.utils.errors"}),
+                          ("neurocs.utils.errors", set())):
         extra = graph[leaf] - allowed
         if extra:
             bad.append(f"{leaf} imports {sorted(extra)} (allowed: {sorted(allowed)})")
     assert not bad, "\n".join(sorted(bad))
 
 
+def _topic(m: str) -> str:
+    parts = m.split(".")
+    return parts[1] if len(parts) > 1 else "neurocs"
+
+
+def test_core_subpackages_import_only_lower_layers():
+    graph = import_graph()
+    topics = {_topic(m) for m in graph if m.startswith("neurocs")}
+    assert topics == set(LAYERS), sorted(topics ^ set(LAYERS))        # every subpackage has a layer
+    bad = [f"{m} -> {d}: {_topic(m)} (layer {LAYERS[_topic(m)]}) imports {_topic(d)} (layer {LAYERS[_topic(d)]})"
+           for m, deps in graph.items() if m.startswith("neurocs") and m not in TOP
+           for d in deps if d.startswith("neurocs") and _topic(d) != _topic(m) and LAYERS[_topic(d)] >= LAYERS[_topic(m)]]
+    assert not bad, "\n".join(sorted(bad))
+    # not vacuous: the report sits above the run machinery, which sits above the training layer
+    assert any(_topic(d) == "run" for d in graph["neurocs.reports.reporting"])
+    assert any(_topic(d) == "train" for d in graph["neurocs.run.pipeline"])
+
+
 def test_the_graph_sees_imports_inside_functions():
     """The checks above are not vacuous: a function-level import counts, and a cycle is found."""
     g = import_graph()
-    assert "neurocs.cli" in g["neurocs.distributed"] and "neurocs.pipeline" in g["neurocs.cli"]
+    assert "neurocs.run.cli" in g["neurocs.run.distributed"] and "neurocs.run.pipeline" in g["neurocs.run.cli"]
     assert "stage1_shape.render" in g["stage2_labels.render_labels"]          # imported inside a function
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from neurocs.config import load_config
-from neurocs.pipeline import DataSource, PipelineError, StageSpec, parse_stage_selection, pipeline_status, run_pipeline
+from neurocs.run.config import load_config
+from neurocs.run.pipeline import DataSource, PipelineError, StageSpec, parse_stage_selection, pipeline_status, run_pipeline
 
 
 def _stages(calls, fail_in=None):

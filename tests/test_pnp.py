@@ -1,4 +1,4 @@
-"""Tests of the batched 4-DoF PnP (neurocs/pnp/): hand-computed cases, round trips, outliers, the
+"""Tests of the batched 4-DoF PnP (neurocs/geometry/pnp/): hand-computed cases, round trips, outliers, the
 scipy reference, masks, covariance, float32, numba vs torch, CUDA."""
 import math
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from neurocs import pnp
-from neurocs.pnp import kernels, solver
-from neurocs.pnp import reprojection_residual, jacobian_wrt_t, solve_pnp_4dof, solve_pnp_reference
+from neurocs.geometry import pnp
+from neurocs.geometry.pnp import kernels, solver
+from neurocs.geometry.pnp import reprojection_residual, jacobian_wrt_t, solve_pnp_4dof, solve_pnp_reference
 from pnp_fixtures import synthetic_problem
 
 BACKENDS = ["torch", "numba"]

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from neurocs import ablate as A
-from neurocs.dataset import InstanceView
+from neurocs.run import ablate as A
+from neurocs.data.dataset import InstanceView
 from stage2_labels.render_labels import raw_label_maps
 
 
@@ -93,8 +93,8 @@ def test_run_ablation_reports_after_every_row_and_runs_the_seed_replicates(tmp_p
     eval.json / stage-2 / stage-3 metrics encode that config, so the rows' figures can be checked."""
     import json
 
-    import neurocs.pipeline as P
-    from neurocs.pipeline import StageRunRecord
+    import neurocs.run.pipeline as P
+    from neurocs.run.pipeline import StageRunRecord
     calls = []
 
     def fake_run(cfg, selection):

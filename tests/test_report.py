@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from neurocs import viz
-from neurocs.config import load_config
-from neurocs.progress import LineProgress, progress_bar
-from neurocs.report import config_differences, write_report
+from neurocs.run.config import load_config
+from neurocs.utils.progress import LineProgress, progress_bar
+from neurocs.reports.report import config_differences, write_report
 from stage4_localize.report import collect_variants, headline, limit_sentence
 
 REPO = Path(__file__).resolve().parents[1]
@@ -148,7 +148,7 @@ def _fake_run(tmp: Path, eval_json, analysis=None, pngs=()) -> tuple:
     if analysis is not None:
         (s4 / "analysis.json").write_text(json.dumps(analysis))
     for name in pngs:
-        from neurocs.kitti import write_png
+        from neurocs.data.kitti import write_png
         write_png(s4 / "analysis" / name, np.full((20, 30, 3), 100, np.uint8))
     rec = SimpleNamespace(name="stage4_localize", key="k4", ran=True, path=s4, metrics={})
     return cfg, [rec]
@@ -287,7 +287,7 @@ def test_progress_bar_is_lines_off_a_terminal_and_tqdm_on_one(monkeypatch):
 
 
 def test_no_stage_uses_tqdm_directly():
-    """Every progress bar goes through neurocs.progress (lines in logs, not carriage-return frames)."""
+    """Every progress bar goes through neurocs.utils.progress (lines in logs, not carriage-return frames)."""
     offenders = []
     for pkg in ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize"):
         for f in (REPO / pkg).rglob("*.py"):
@@ -301,7 +301,7 @@ def test_no_stage_uses_tqdm_directly():
 
 def test_board_round_trip_and_purge_after_resume(tmp_path):
     ea_mod = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
-    from neurocs.tb import open_board
+    from neurocs.train.tb import open_board
     b = open_board(tmp_path)
     for s in (10, 20, 30):                          # the killed run logged up to step 30 ...
         b(s, {"loss": 1.0 / s, "eval": {"iou": 0.5}, "variant": "M", "bad": float("nan"), "step": s})

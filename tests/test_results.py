@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from neurocs.results import README_BEGIN, README_END, headline_block, load_runs, results_markdown, write_results
+from neurocs.reports.results import README_BEGIN, README_END, headline_block, load_runs, results_markdown, write_results
 
 
 def _summary(path, run_seed, synth_seed, base, ivw):
@@ -56,7 +56,7 @@ def test_readme_headline_block_is_replaced_from_the_runs(tmp_path):
 
 
 def test_student_bench_table_one_row_per_candidate():
-    from neurocs.results import results_markdown
+    from neurocs.reports.results import results_markdown
     bench = {"run": "w0_s0", "budget_s": 287.0,
              "environment": {"cpu": "Test CPU", "threads": 2, "matmul_gflops": 201.4, "alone": False, "shared": "helpers"},
              "candidates": [{"name": "w32", "overrides": ["stage3.backbone_width=32"], "gflop_per_crop": 0.851,

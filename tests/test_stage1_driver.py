@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from neurocs import geometry as geo
-from neurocs.config import load_config
-from neurocs.dataset import KittiDataset, crop_resize
-from neurocs.pipeline import DataSource, StageContext
+from neurocs.run.config import load_config
+from neurocs.data.dataset import KittiDataset, crop_resize
+from neurocs.run.pipeline import DataSource, StageContext
 from stage1_shape import train as T
 from stage1_shape.checkpoint import load_shape_model, save_shape_model
 from stage1_shape.driver import (CHECKPOINT, METRICS, build_model, extract_records, run,

@@ -15,11 +15,11 @@ import torch
 from click.testing import CliRunner
 
 from neurocs import geometry as geo
-from neurocs import kitti as K
-from neurocs import labels_h5
-from neurocs.config import load_config
-from neurocs.dataset import KittiDataset, crop_pixel_centres, crop_resize, instance_view
-from neurocs.pipeline import DataSource, StageContext
+from neurocs.data import kitti as K
+from neurocs.data import labels_h5
+from neurocs.run.config import load_config
+from neurocs.data.dataset import KittiDataset, crop_pixel_centres, crop_resize, instance_view
+from neurocs.run.pipeline import DataSource, StageContext
 from stage1_shape.checkpoint import save_shape_model
 from stage1_shape.model import ShapeModel
 from stage1_shape.render import rays_for_crop, render_instances, render_rays_reference
@@ -391,7 +391,7 @@ def test_inspect_ply(world, tmp_path):
 
 
 def test_inspect_registered_in_cli():
-    from neurocs.cli import main
+    from neurocs.run.cli import main
     res = CliRunner().invoke(main, ["inspect", "--help"])
     assert res.exit_code == 0 and "--frame-coords" in res.output
 

@@ -15,10 +15,10 @@ import torch.nn.functional as F
 
 from box_world import BoxCar, p2_for, render_uv, write_label_h5, write_world
 from neurocs import geometry as geo
-from neurocs.config import load_config
-from neurocs.dataset import crop_pixel_centres, crop_window
-from neurocs.pipeline import DataSource, StageContext
-from neurocs.pnp import jacobian_wrt_t, solve_pnp_4dof
+from neurocs.run.config import load_config
+from neurocs.data.dataset import crop_pixel_centres, crop_window
+from neurocs.run.pipeline import DataSource, StageContext
+from neurocs.geometry.pnp import jacobian_wrt_t, solve_pnp_4dof
 from stage3_student.data import (CropParams, ImageCache, LabelSet, collate, flip_box, flip_p2, flip_window,
                                  make_sample)
 from stage3_student.losses import crop_correspondences, pnp_on_batch
@@ -415,7 +415,7 @@ def test_jacobian_map_hand_checked_pixel():
                      torch.tensor([[1.0, 1.5, 10.0]], dtype=torch.float64), torch.tensor([0.06, 0.0, 0.0]))
     assert J.shape == (1, 4, 4, 4)
     np.testing.assert_allclose(J[0, :, 2, 1].numpy(), [0.0961538, -0.0190459, 0.0961538, -0.0124815], atol=2e-7)
-    # every pixel, at a non-zero yaw: the four non-zero entries of neurocs.pnp.jacobian_wrt_t
+    # every pixel, at a non-zero yaw: the four non-zero entries of neurocs.geometry.pnp.jacobian_wrt_t
     g = torch.Generator().manual_seed(0)
     nocs = torch.rand(2, 8, 8, 3, generator=g, dtype=torch.float64) - 0.5
     size = torch.tensor([[4.0, 1.5, 1.8], [3.8, 1.6, 1.7]], dtype=torch.float64)
@@ -530,7 +530,7 @@ def test_stage_run_resume_and_load_student_round_trip(box_world, tmp_path):
 
 def test_train_split_trainval_stage3_reads_the_labels_stage2_wrote(tmp_path):
     """With dataset.train_split: trainval, stage 2's "train" entry writes labels_trainval.h5 (split names are
-    ImageSets names, neurocs.splits) and stage 3 trains on exactly that file; a missing file is an error
+    ImageSets names, neurocs.data.splits) and stage 3 trains on exactly that file; a missing file is an error
     that names it and says what stage 2 holds."""
     import dataclasses
 
@@ -574,7 +574,7 @@ def test_holdout_frames_are_whole_seeded_and_disjoint(tmp_path):
     assert not set(out) & set(keep.frame_id.tolist()) and len(keep) == n - 8      # whole frames
     assert ls.holdout(0.2, seed=3)[1] == out                                      # seeded
     assert len({tuple(ls.holdout(0.2, seed=s)[1]) for s in range(10)}) > 3       # and the seed matters
-    from neurocs.splits import HOLDOUT_FILE, holdout_text, read_holdout
+    from neurocs.data.splits import HOLDOUT_FILE, holdout_text, read_holdout
     d = tmp_path / "artifact"
     d.mkdir()
     assert read_holdout(d) == (d / HOLDOUT_FILE, [])                               # no list: no frames

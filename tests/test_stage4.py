@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from neurocs import geometry as geo
-from neurocs import kitti
+from neurocs.data import kitti
 from neurocs import viz
-from neurocs.pnp import reprojection_residual
+from neurocs.geometry.pnp import reprojection_residual
 from stage4_localize import driver as D
 from stage4_localize import localize as L
 from stage4_localize import sources as S
@@ -141,7 +141,7 @@ class FakeStudent:
         self.windows = None
 
     def make_crops(self, image, boxes2d):
-        from neurocs.dataset import crop_array
+        from neurocs.data.dataset import crop_array
         S = self.crop_size
         c = (boxes2d[:, :2] + boxes2d[:, 2:]) / 2
         x0 = np.floor(c - S / 2).astype(np.int64)
@@ -151,7 +151,7 @@ class FakeStudent:
 
     def predict(self, crops, tta_flip):
         from types import SimpleNamespace
-        from neurocs.dataset import crop_array
+        from neurocs.data.dataset import crop_array
         assert crops.shape[1:] == (3, self.crop_size, self.crop_size)
         ids = np.stack([crop_array(self.inst, tuple(w)) for w in self.windows[:len(crops)]])
         nocs = np.stack([crop_array(self.nocs, tuple(w)) for w in self.windows[:len(crops)]])
@@ -349,8 +349,8 @@ def _with_pedestrians(world: Path, out: Path) -> int:
 def test_end_to_end_oracle_beats_base(tiny_world, tmp_path, capsys):
     """The oracle source end to end, on the world's detections plus one Pedestrian detection per val frame:
     the Pedestrian rows pass through every variant untouched and no count includes them."""
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, StageContext
     cfg = load_config(None, [f"run.runs_dir={tmp_path / 'runs'}", "run.device=cpu", "run.progress=false",
                              "stage4.nocs_source=oracle", "stage4.pictures=1"])
     det_dir = tmp_path / "detections"
@@ -445,8 +445,8 @@ def _assert_gt_yaw(world, res_dir, ids):
 
 
 def test_oracle_source_refused_on_real_data(tmp_path):
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, PipelineError, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, PipelineError, StageContext
     cfg = load_config(None, ["stage4.nocs_source=oracle"])
     ctx = StageContext(cfg=cfg, section=cfg.stage4, data=DataSource(tmp_path, tmp_path, "x", False), inputs={},
                        work_dir=tmp_path, key="k", device="cpu", progress=False)
@@ -458,8 +458,8 @@ def test_end_to_end_student_source_plumbing(tiny_world, tmp_path):
     """The student source with an untrained (random) student: every variant is written and evaluated,
     counts add up, scores are IoU x detector score (pnp) or the detector score (no_score variant), and
     the oracle reference rides along. Checks the plumbing, not accuracy."""
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, StageContext
     from stage3_student.model import Student
     torch.manual_seed(0)
     art = tmp_path / "student"
@@ -518,8 +518,8 @@ def test_pnp_calibration_needs_held_out_frames_of_the_train_split(tiny_world, tm
     """The student's calibration frames come from stage 3's holdout_frames.txt: none listed -> the calibrated
     fusion is off with a warning (and a primary that needs it is an error naming what it needs); a frame that
     is not in the train split is an error naming the file."""
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, PipelineError, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, PipelineError, StageContext
     from stage3_student.model import Student
     art = tmp_path / "student"
     art.mkdir()

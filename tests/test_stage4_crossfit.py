@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from neurocs.seeds import crossfit_halves
+from neurocs.utils.seeds import crossfit_halves
 from stage4_localize import calibration as C
 from stage4_localize import driver as D
 from stage4_localize import sources as S
@@ -32,8 +32,8 @@ def world(tmp_path_factory):
 
 
 def _ctx(tmp_path, root, detections, *extra):
-    from neurocs.config import load_config
-    from neurocs.stage import DataSource, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.stage import DataSource, StageContext
     cfg = load_config(None, ["run.device=cpu", "run.progress=false", *extra])
     return StageContext(cfg=cfg, section=cfg.stage4, data=DataSource(root, detections, "x", True), inputs={},
                         work_dir=tmp_path, key="k", device="cpu", progress=False)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from neurocs import geometry as geo
-from neurocs.pnp import PnPResult
+from neurocs.geometry.pnp import PnPResult
 from stage4_localize import localize as L
 from stage4_localize import variants as V
 

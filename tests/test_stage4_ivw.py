@@ -131,7 +131,7 @@ class ExactStudent:
     S = 512
 
     def __init__(self, world, exact: set[str]):
-        from neurocs import kitti
+        from neurocs.data import kitti
         from neurocs.synth import read_exact
         self.frames = {}
         for split in ("train", "val"):
@@ -168,7 +168,7 @@ class ExactStudent:
 
     def predict(self, crops, tta_flip):
         import torch
-        from neurocs.dataset import crop_array
+        from neurocs.data.dataset import crop_array
         from stage3_student.model import StudentPrediction
         inst, nocs = self._maps
         ids = np.stack([crop_array(inst, tuple(w)) for w in self._win[:len(crops)]])
@@ -181,8 +181,8 @@ class ExactStudent:
 
 
 def _ctx(world, tmp_path, holdout: list[str], *extra):
-    from neurocs.config import load_config
-    from neurocs.pipeline import DataSource, StageContext
+    from neurocs.run.config import load_config
+    from neurocs.run.pipeline import DataSource, StageContext
     art = tmp_path / "student"
     art.mkdir(parents=True, exist_ok=True)
     (art / "holdout_frames.txt").write_text("".join(f"{f}\n" for f in holdout))
@@ -197,7 +197,7 @@ def _ctx(world, tmp_path, holdout: list[str], *extra):
 
 def _matched(world, fids) -> int:
     """Detections of the frames that overlap a GT car (the calibration's sample), counted here."""
-    from neurocs import kitti
+    from neurocs.data import kitti
     n = 0
     for fid in fids:
         det = kitti.read_label(world / "detections" / "train" / f"{fid}.txt", result=True)
@@ -211,7 +211,7 @@ def test_pnp_calibration_is_the_students_pnp_on_the_held_out_frames(tiny_world, 
     ~0 (an exact PnP), far below the detector's (measured on the train split); the student is asked about
     that frame alone. A calibration from the detector's boxes would give the detector's variances, one
     from the evaluated (val) or the other train frames the shrunk student's ~0.25."""
-    from neurocs import kitti
+    from neurocs.data import kitti
     from stage4_localize import driver as D
     train = kitti.read_split(tiny_world / "ImageSets" / "train.txt")
     held = [f for f in train if _matched(tiny_world, [f]) >= 3][0]
@@ -239,7 +239,7 @@ def test_ivw_in_the_run_weighs_by_the_held_out_calibration(tiny_world, tmp_path,
     -- the run passes the PnP's calibration as the PnP's variance and the detector's as the detector's."""
     import json
     import stage3_student.model as SM
-    from neurocs import kitti
+    from neurocs.data import kitti
     from stage4_localize import driver as D
     train = kitti.read_split(tiny_world / "ImageSets" / "train.txt")
     held = [f for f in train if _matched(tiny_world, [f]) >= 3][0]

@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from neurocs.cli import main
-from neurocs.reporting import ReportSection, SectionInput, fmt
-from neurocs.stage import DataSource, StageContext, StageSpec
+from neurocs.run.cli import main
+from neurocs.reports.reporting import ReportSection, SectionInput, fmt
+from neurocs.run.stage import DataSource, StageContext, StageSpec
 
 REPO = Path(__file__).resolve().parents[1]
-FRAME = ("neurocs/pipeline.py", "neurocs/report.py", "neurocs/cli.py", "neurocs/stage.py", "neurocs/reporting.py")
+FRAME = ("neurocs/run/pipeline.py", "neurocs/reports/report.py", "neurocs/run/cli.py", "neurocs/run/stage.py", "neurocs/reports/reporting.py")
 
 
 def _check(cfg, data: DataSource) -> list[str]:
@@ -70,7 +70,7 @@ def _kitti_root(tmp_path: Path) -> Path:
 
 
 def test_a_stage_registered_only_here_gets_its_input_check_and_report_section(tmp_path, with_stub):
-    from neurocs.pipeline import discover_stages
+    from neurocs.run.pipeline import discover_stages
     assert list(discover_stages())[-1] == "stage5_stub"
     cfg = _kitti_root(tmp_path)
     root = tmp_path / "kitti"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from neurocs import geometry as G
-from neurocs import kitti as K
-from neurocs.kins import read_kins_masks
+from neurocs.data import kitti as K
+from neurocs.data.kins import read_kins_masks
 from neurocs.configs.synth import DetectorNoiseConfig, SynthConfig
 from neurocs.synth import (OCCLUSION_THRESHOLDS, detect_frame, detector_identity, generate_world, is_complete, read_exact, world_identity,
                            write_preview)

@@ -9,7 +9,7 @@ import pytest
 
 def test_a_new_event_file_sorts_after_every_existing_one(tmp_path):
     pytest.importorskip("torch.utils.tensorboard")
-    from neurocs.tb import open_board
+    from neurocs.train.tb import open_board
     now = int(time.time())
     fake = tmp_path / f"events.out.tfevents.{now + 1}.host.1.9"          # an earlier file of the coming second
     fake.write_bytes(b"")

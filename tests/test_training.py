@@ -1,4 +1,4 @@
-"""neurocs.training (the loop scaffold of stages 1 and 3) and neurocs.atomic."""
+"""neurocs.train.training (the loop scaffold of stages 1 and 3) and neurocs.utils.atomic."""
 from __future__ import annotations
 
 import json
@@ -6,8 +6,8 @@ import json
 import pytest
 import torch
 
-from neurocs.atomic import atomic_path, atomic_write_text
-from neurocs.training import TrainingRun
+from neurocs.utils.atomic import atomic_path, atomic_write_text
+from neurocs.train.training import TrainingRun
 
 
 def test_log_feeds_writers_and_resume_cuts_the_log_to_the_checkpoint(tmp_path):
@@ -61,7 +61,7 @@ def test_atomic_write_leaves_old_file_or_new_and_no_temporary(tmp_path):
 def test_seeds_are_seed_sequence_streams():
     import numpy as np
 
-    from neurocs import seeds
+    from neurocs.utils import seeds
     a = seeds.rng(3, 1, 11).standard_normal(4)
     assert np.array_equal(a, np.random.default_rng([3, 1, 11]).standard_normal(4))   # same stream
     assert not np.array_equal(a, seeds.rng(3, 1, 12).standard_normal(4))

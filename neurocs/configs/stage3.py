@@ -33,7 +33,7 @@ class Stage3Config:
     w_score: float = 1.0  # weight of the IoU score L2
     size_noise: float = 0.05  # relative size perturbation (like a detector's) for the PnP in training
     nocs_loss: Literal["l2", "l1", "smooth_l1"] = "l2"  # NOCS regression loss (stage3_student/losses.py: L1 shrinks the NOCS map less toward the mean)
-    bf16: bool | Literal["auto"] = False  # bf16 autocast: true, false, or auto = only where the device has native bf16 (AMX / AVX512-BF16, CUDA bf16; neurocs.hw); 1.4-1.7x float32 training throughput on AMX (bench_stage3), ~4x slower where emulated
+    bf16: bool | Literal["auto"] = False  # bf16 autocast: true, false, or auto = only where the device has native bf16 (AMX / AVX512-BF16, CUDA bf16; neurocs.utils.hw); 1.4-1.7x float32 training throughput on AMX (bench_stage3), ~4x slower where emulated
     num_workers: int = 0  # data-loader worker processes (0 = in the main process, with a prefetch thread)
     prefetch: int = 2  # batches built ahead by the prefetch thread when num_workers = 0 (0 = synchronous)
     decoder_channels: int = 64  # channels of the top-down decoder (and of the features fed to the score head)

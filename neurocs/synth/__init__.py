@@ -19,7 +19,7 @@ Layout written by :func:`generate_world`::
 """
 from neurocs.synth.detector import detect_frame, detector_identity, ensure_detections, simulate_detections
 from neurocs.synth.preview import write_preview
-from neurocs.exact import ExactFrame, read_exact
+from neurocs.data.exact import ExactFrame, read_exact
 from neurocs.synth.world import GENERATOR_VERSION, OCCLUSION_THRESHOLDS, generate_world, is_complete, split_ids, world_identity
 
 __all__ = ["ExactFrame", "GENERATOR_VERSION", "OCCLUSION_THRESHOLDS", "detect_frame", "detector_identity",

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from neurocs import geometry as G
-from neurocs import kitti as K
+from neurocs.data import kitti as K
 from neurocs.evaluation import evaluate
-from neurocs.iou import iou_3d
+from neurocs.geometry.iou import iou_3d
 
 MATCH_IOU = 0.5
 DEPTH_BINS = ((0.0, 20.0), (20.0, 40.0), (40.0, np.inf))

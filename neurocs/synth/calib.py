@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from neurocs.kitti import Calib
+from neurocs.data.kitti import Calib
 
 IMAGE_W = 1242  # pixels, image 2 width
 IMAGE_H = 375   # pixels, image 2 height

@@ -46,8 +46,8 @@ from pathlib import Path
 import numpy as np
 
 from neurocs import geometry as G
-from neurocs import kitti as K
-from neurocs.atomic import atomic_write_text
+from neurocs.data import kitti as K
+from neurocs.utils.atomic import atomic_write_text
 from neurocs.configs.synth import DetectorNoiseConfig, SynthConfig
 from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib
 from neurocs.synth.identity import world_identity

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from neurocs import geometry as G
-from neurocs import kitti as K
+from neurocs.data import kitti as K
 
 # box edges as corner-index pairs (geometry.box_corners_obj order): bottom, top, verticals
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from neurocs import geometry as G
-from neurocs import kitti as K
+from neurocs.data import kitti as K
 from neurocs.configs.synth import SynthConfig
-from neurocs.errors import os_error_message, os_error_reason, with_filename
-from neurocs.kins import rle_encode, write_kins_json
+from neurocs.utils.errors import os_error_message, os_error_reason, with_filename
+from neurocs.data.kins import rle_encode, write_kins_json
 from neurocs.synth import render as R
 from neurocs.synth.calib import IMAGE_H, IMAGE_W, kitti_calib, lidar_pose
 from neurocs.synth.identity import GENERATOR_VERSION, content_config, world_identity  # noqa: F401 (re-exported)
@@ -280,8 +280,8 @@ def _write_frames(cfg: SynthConfig, part: Path, progress: bool) -> tuple[dict, i
     """Generate every frame into ``part``, streaming: at most a few frames per worker are in flight, and each
     frame's KINS records go to a temporary file as it is done (memory does not grow with ``cfg.frames``);
     then the splits and the KINS json. Returns (counts, rays cast, train ids, val ids)."""
-    from neurocs.kins import write_kins_json_stream
-    from neurocs.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
+    from neurocs.data.kins import write_kins_json_stream
+    from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
 
     n = cfg.frames
     workers = max(1, min(cfg.workers, n, os.cpu_count() or 1))

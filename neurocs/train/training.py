@@ -3,7 +3,7 @@
 A loop owns its math (what one step computes); this owns what every loop needs around it, once:
 
 * **resume**: rank 0 decides whether ``checkpoint.pt`` exists; every rank loads rank 0's file;
-* **checkpoints**: written atomically by rank 0 (:mod:`neurocs.atomic`), deleted when the artifact is done;
+* **checkpoints**: written atomically by rank 0 (:mod:`neurocs.utils.atomic`), deleted when the artifact is done;
 * **logging**: :meth:`TrainingRun.log` is the one place metrics are emitted — rank 0 appends a line to
   ``metrics.jsonl`` and passes ``(step, scalars)`` to every plugged-in writer (e.g. TensorBoard). A resumed
   run first drops the lines after its checkpoint, so the file equals an uninterrupted run's;
@@ -22,9 +22,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from neurocs import collective as C
-from neurocs.atomic import atomic_torch_save, atomic_write_text
-from neurocs.errors import DamagedFileError, with_filename
+from neurocs.train import collective as C
+from neurocs.utils.atomic import atomic_torch_save, atomic_write_text
+from neurocs.utils.errors import DamagedFileError, with_filename
 
 __all__ = ["ProgressHook", "MetricsWriter", "TrainingRun", "global_terms"]
 

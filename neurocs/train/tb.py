@@ -11,7 +11,7 @@ with ``NEUROCS_TENSORBOARD=0``, :func:`open_board` returns a board that writes n
 once. The writer is opened at the first logged step with ``purge_step`` = that step: after a kill and
 resume TensorBoard drops the killed run's events at or after it, so the curves show each step once.
 
-A board is a :data:`neurocs.training.MetricsWriter` (``board(step, scalars)``): pass it in a training
+A board is a :data:`neurocs.train.training.MetricsWriter` (``board(step, scalars)``): pass it in a training
 run's ``writers``; it is passed explicitly to whoever logs (no global writer).
 """
 from __future__ import annotations
@@ -75,7 +75,7 @@ class Board:
         return self.writer
 
     def __call__(self, step: int, scalars: Mapping) -> None:
-        """The :data:`neurocs.training.MetricsWriter` interface."""
+        """The :data:`neurocs.train.training.MetricsWriter` interface."""
         self.scalars(step, scalars)
 
     def scalars(self, step: int, values: Mapping, prefix: str = "", skip=("step", "epoch")) -> int:
@@ -106,7 +106,7 @@ class Board:
         """PNG files (at most ``limit``) as images tagged ``prefix/<file stem>``. Returns how many."""
         if not self.enabled:
             return 0
-        from neurocs.kitti import read_image
+        from neurocs.data.kitti import read_image
         n = 0
         for p in list(paths)[:limit]:
             self.image(f"{prefix}/{Path(p).stem}", read_image(Path(p)), step)

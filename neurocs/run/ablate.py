@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from neurocs.config import PipelineConfig, load_config
-from neurocs.kitti import atomic_write_text
+from neurocs.run.config import PipelineConfig, load_config
+from neurocs.data.kitti import atomic_write_text
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
     compare each difference with (see ``verdicts``). on_row(results so far) is called after every row
     (the CLI writes the table then, so a killed ablation keeps its finished rows; their stages are
     cached, so a re-run only runs the rest)."""
-    from neurocs.pipeline import run_pipeline
+    from neurocs.run.pipeline import run_pipeline
 
     chosen = [r for r in ROWS if rows is None or r.name in rows]
     unknown = set(rows or []) - {r.name for r in ROWS}

@@ -1,6 +1,6 @@
 """The PnP's API (:func:`solve_pnp_4dof`, :class:`PnPResult`, the residual and its Jacobian) and its torch
-path; the problem, conventions and algorithm are in the package docstring (:mod:`neurocs.pnp`), the numba
-twin in :mod:`neurocs.pnp.kernels`."""
+path; the problem, conventions and algorithm are in the package docstring (:mod:`neurocs.geometry.pnp`), the numba
+twin in :mod:`neurocs.geometry.pnp.kernels`."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from neurocs.geometry import rotate_y_xz
-from neurocs.pnp.kernels import HAVE_NUMBA, solve_numba
+from neurocs.geometry.pnp.kernels import HAVE_NUMBA, solve_numba
 
 __all__ = ["PnPResult", "solve_pnp_4dof", "reprojection_residual", "jacobian_wrt_t", "DEFAULT_EPS",
            "DEFAULT_HUBER_DELTA"]

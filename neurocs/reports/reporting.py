@@ -1,4 +1,4 @@
-"""What a stage's section of the run report is made of (``runs/<name>/report.md``, :mod:`neurocs.report`).
+"""What a stage's section of the run report is made of (``runs/<name>/report.md``, :mod:`neurocs.reports.report`).
 
 A stage's ``StageSpec.report`` takes a :class:`SectionInput` (its published artifact as a
 :class:`StageData`, the run folder, the pictures folder, the figures of the sections before it) and returns
@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from neurocs.config import PipelineConfig
+    from neurocs.run.config import PipelineConfig
 
 __all__ = ["StageData", "SectionInput", "ReportSection", "Assets", "read_json", "fmt", "figure_table",
            "artifact_link", "add_pictures", "learning_curves"]
@@ -89,7 +89,7 @@ class Assets:
         return f"report_assets/{name}"
 
     def draw(self, img: np.ndarray, name: str) -> str:
-        from neurocs.kitti import write_png
+        from neurocs.data.kitti import write_png
         write_png(self.folder / name, img)
         self.items.append(name)
         return f"report_assets/{name}"

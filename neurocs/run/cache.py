@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from neurocs import __version__
-from neurocs.atomic import atomic_write_text
-from neurocs.errors import DamagedFileError
+from neurocs.utils.atomic import atomic_write_text
+from neurocs.utils.errors import DamagedFileError
 
 MANIFEST = "manifest.json"
 

@@ -12,7 +12,7 @@ How each stage uses them (the stage drivers read :class:`Shard` from ``StageCont
   rank 0 merges the blocks into the one artifact.
 
 The process group itself is joined by :func:`init_from_env` from torchrun's environment (gloo on CPU,
-NCCL on CUDA); the worker that calls it is :mod:`neurocs.distributed`.
+NCCL on CUDA); the worker that calls it is :mod:`neurocs.run.distributed`.
 """
 from __future__ import annotations
 

@@ -67,8 +67,8 @@ units of sigma and a larger delta (e.g. 1-3) is appropriate — pass it explicit
 """
 from __future__ import annotations
 
-from neurocs.pnp.reference import solve_pnp_reference
-from neurocs.pnp.solver import (DEFAULT_EPS, DEFAULT_HUBER_DELTA, PnPResult, jacobian_wrt_t, reprojection_residual,
+from neurocs.geometry.pnp.reference import solve_pnp_reference
+from neurocs.geometry.pnp.solver import (DEFAULT_EPS, DEFAULT_HUBER_DELTA, PnPResult, jacobian_wrt_t, reprojection_residual,
                                 solve_pnp_4dof)
 
 __all__ = ["PnPResult", "solve_pnp_4dof", "reprojection_residual", "jacobian_wrt_t", "solve_pnp_reference",

@@ -7,7 +7,7 @@
 * depth completion PNG: uint16, metres x 256, 0 = invalid. PENet writes a 352 x 1216 bottom crop
   (rows H-352.., columns centred); :func:`read_depth_png` maps it back onto the full image.
 * instance PNG (our format): uint16, 0 = background, k = label row k + 1.
-* KINS-style COCO json: polygons or RLE per instance, matched to label rows by 2D IoU (neurocs/kins.py).
+* KINS-style COCO json: polygons or RLE per instance, matched to label rows by 2D IoU (neurocs/data/kins.py).
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from neurocs.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (the one home; re-exported)
+from neurocs.utils.atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (the one home; re-exported)
 
 LABEL_COLUMNS = 15
 RESULT_COLUMNS = 16
@@ -320,7 +320,7 @@ def write_instance_png(path, ids: np.ndarray) -> None:
     write_png(path, np.asarray(ids).astype(np.uint16))
 
 
-# KINS / COCO masks: neurocs/kins.py (reading, writing: write_kins_json, rle_encode, rle_decode,
+# KINS / COCO masks: neurocs/data/kins.py (reading, writing: write_kins_json, rle_encode, rle_decode,
 # decode_segmentation); it imports this module, never the reverse.
 
 def box_iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:

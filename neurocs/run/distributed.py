@@ -5,8 +5,8 @@ joined by ``torch.distributed.init_process_group`` from torchrun's environment (
 ``LOCAL_RANK``, ``MASTER_ADDR``/``MASTER_PORT`` or a c10d rendezvous), backend **gloo on CPU, NCCL on
 CUDA**; the training stages wrap their step in ``torch.nn.parallel.DistributedDataParallel``.
 
-How each stage scales (the stage drivers read :class:`neurocs.collective.Shard` from ``StageContext.shard``
-and use the primitives of :mod:`neurocs.collective`):
+How each stage scales (the stage drivers read :class:`neurocs.train.collective.Shard` from ``StageContext.shard``
+and use the primitives of :mod:`neurocs.train.collective`):
 
 * stage 1 / stage 3 (training, DDP): every rank draws the *same* global batch from the same seeded
   generators and computes its contiguous slice ``shard_range`` of it; each rank's loss is its share of
@@ -20,18 +20,18 @@ and use the primitives of :mod:`neurocs.collective`):
   ``--shard i/n`` processes (several machines, one shared runs folder) whose parts a later run without
   ``--shard`` merges.
 
-The artifact cache (keys, fresh/stale, publish) stays in :func:`neurocs.pipeline.run_pipeline`, on rank 0;
+The artifact cache (keys, fresh/stale, publish) stays in :func:`neurocs.run.pipeline.run_pipeline`, on rank 0;
 keys never depend on the number of processes.
 
 Entry point under torchrun::
 
-    torchrun --nproc_per_node N -m neurocs.distributed [--config F] [--set K=V ...] run --stages 1
+    torchrun --nproc_per_node N -m neurocs.run.distributed [--config F] [--set K=V ...] run --stages 1
 
-(the same arguments as ``neurocs-pipeline``; :func:`neurocs.launch.torchrun_command` builds this line).
+(the same arguments as ``neurocs-pipeline``; :func:`neurocs.run.launch.torchrun_command` builds this line).
 
 Layering (docs/DESIGN.md §3): this module is the torchrun *worker*, at the top beside the CLI it
-re-enters. The collective primitives the stages call are in :mod:`neurocs.collective` (the bottom
-layer); the command-line builders in :mod:`neurocs.launch`.
+re-enters. The collective primitives the stages call are in :mod:`neurocs.train.collective` (the bottom
+layer); the command-line builders in :mod:`neurocs.run.launch`.
 """
 from __future__ import annotations
 
@@ -41,17 +41,17 @@ from typing import Sequence
 
 import click
 
-from neurocs.cli import main as cli_main
-from neurocs.collective import init_from_env
-from neurocs.config import load_config
-from neurocs.pipeline import resolve_device
+from neurocs.run.cli import main as cli_main
+from neurocs.train.collective import init_from_env
+from neurocs.run.config import load_config
+from neurocs.run.pipeline import resolve_device
 
 __all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """torchrun worker: join the process group (device from the config), then run the neurocs-pipeline
-    command line given in argv; the ``run`` command sees the group through :func:`neurocs.collective.current_shard`."""
+    command line given in argv; the ``run`` command sees the group through :func:`neurocs.train.collective.current_shard`."""
     import torch.distributed as dist
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -66,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     device = resolve_device(load_config(cfg_path, overrides).run.device)
     init_from_env(device)
     try:
-        rc = cli_main.main(args=argv, prog_name="neurocs.distributed", standalone_mode=False)
+        rc = cli_main.main(args=argv, prog_name="neurocs.run.distributed", standalone_mode=False)
     except click.ClickException as e:
         e.show()
         rc = e.exit_code

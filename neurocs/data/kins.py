@@ -46,8 +46,8 @@ from typing import Callable, Iterable
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from neurocs.atomic import atomic_path
-from neurocs.kitti import KittiFormatError, box_iou_2d, match_boxes_greedy
+from neurocs.utils.atomic import atomic_path
+from neurocs.data.kitti import KittiFormatError, box_iou_2d, match_boxes_greedy
 
 __all__ = ["read_kins_masks", "write_kins_json", "KINS_CATEGORIES", "KINS_NAME_TO_KITTI", "KinsAnnotation", "KinsIndex", "FrameMatch", "load_kins",
            "clear_cache", "rle_encode", "rle_decode", "decode_segmentation", "box_iou_2d", "match_frame",
@@ -415,7 +415,7 @@ def write_kins_json_stream(path, frames: Callable[[], Iterable[dict]]) -> None:
     """:func:`write_kins_json` with ``frames()`` giving the frames anew on each call (it is read twice:
     images, then annotations), one at a time: memory does not grow with the number of frames. The bytes
     are those of ``json.dumps({"images", "annotations", "categories"}, separators=(",", ":"))``; written
-    to a temporary file and renamed (:mod:`neurocs.atomic`)."""
+    to a temporary file and renamed (:mod:`neurocs.utils.atomic`)."""
     def rle(m):
         return m if isinstance(m, dict) else rle_encode(m)
 

@@ -1,5 +1,5 @@
-"""The numba twin of the torch path (:mod:`neurocs.pnp.solver`): the same algorithm on the CPU, one fused
-kernel per object, parallel over objects, float64 inside (the package docstring, :mod:`neurocs.pnp`)."""
+"""The numba twin of the torch path (:mod:`neurocs.geometry.pnp.solver`): the same algorithm on the CPU, one fused
+kernel per object, parallel over objects, float64 inside (the package docstring, :mod:`neurocs.geometry.pnp`)."""
 from __future__ import annotations
 
 import math

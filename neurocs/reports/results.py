@@ -238,7 +238,7 @@ def student_bench_table(bench: dict, path: str) -> list[str]:
 
 def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = None) -> Path:
     """Write the results document; with ``readme`` also its headline block (README_BEGIN .. README_END)."""
-    from neurocs.atomic import atomic_write_text
+    from neurocs.utils.atomic import atomic_write_text
     benches = [(str(p), json.loads(Path(p).expanduser().read_text())) for p in bench_files]
     runs = load_runs(run_dirs)
     out = Path(out).expanduser()

@@ -1,6 +1,6 @@
 """torchrun command lines for ``neurocs-pipeline run --nproc N`` (docs/DESIGN.md §6): pure functions, no
-process group. The worker these lines start is :mod:`neurocs.distributed`; the primitives the stages use
-are in :mod:`neurocs.collective`.
+process group. The worker these lines start is :mod:`neurocs.run.distributed`; the primitives the stages use
+are in :mod:`neurocs.train.collective`.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ __all__ = ["torchrun_command", "format_command", "cli_args_for"]
 
 def torchrun_command(nproc: int, cli_args: Sequence[str], *, nnodes: int = 1, rdzv_endpoint: str = "",
                      python: str | None = None, launcher: str = "torchrun") -> list[str]:
-    """The torchrun command line that runs ``neurocs.distributed`` with the given CLI arguments.
+    """The torchrun command line that runs ``neurocs.run.distributed`` with the given CLI arguments.
 
     nproc: processes per node (one per GPU); nnodes > 1 uses torchrun's c10d rendezvous at
     ``rdzv_endpoint`` (host:port of any node; run the same command on every node). nnodes == 1 uses
@@ -33,7 +33,7 @@ def torchrun_command(nproc: int, cli_args: Sequence[str], *, nnodes: int = 1, rd
                  "--rdzv_id=neurocs"]
     else:
         head += ["--standalone", "--nnodes=1"]
-    return head + [f"--nproc_per_node={nproc}", "-m", "neurocs.distributed", *cli_args]
+    return head + [f"--nproc_per_node={nproc}", "-m", "neurocs.run.distributed", *cli_args]
 
 
 def format_command(cmd: Sequence[str]) -> str:

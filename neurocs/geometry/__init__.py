@@ -1,4 +1,5 @@
-"""Pure geometry functions. Every convention of the project is written down once, here.
+"""Pure geometry functions. Every convention of the project is written down once, here; the 3D IoU
+(:mod:`neurocs.geometry.iou`) and the 4-DoF PnP (:mod:`neurocs.geometry.pnp`) are its subpackages.
 
 Frames
 ------
@@ -48,7 +49,7 @@ def yaw_to_rotation(ry):
 def rotate_y_xz(c, s, x, z):
     """``R_y`` of :func:`yaw_to_rotation` applied to points given by their x and z (y is unchanged), with
     ``c, s = cos(ry), sin(ry)``: ``(c x + s z, c z - s x)``. Plain arithmetic, so numpy arrays, torch
-    tensors and numba kernels (:mod:`neurocs.pnp.kernels`, jitted inline) share this one definition."""
+    tensors and numba kernels (:mod:`neurocs.geometry.pnp.kernels`, jitted inline) share this one definition."""
     return c * x + s * z, c * z - s * x
 
 

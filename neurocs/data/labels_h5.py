@@ -2,9 +2,9 @@
 
 Owned by the core so that stage 2 writes and stage 3 reads it without importing each other.
 
-File ``labels_<imageset>.h5`` (:func:`label_file_name`; the split's ImageSets name, :mod:`neurocs.splits`) — fixed-size arrays indexed by instance ``i`` (N instances), maps of
+File ``labels_<imageset>.h5`` (:func:`label_file_name`; the split's ImageSets name, :mod:`neurocs.data.splits`) — fixed-size arrays indexed by instance ``i`` (N instances), maps of
 ``S x S`` pixels covering the crop ``window`` of the image (stretched; see
-``neurocs.dataset.crop_resize`` / ``resample_map``):
+``neurocs.data.dataset.crop_resize`` / ``resample_map``):
 
 ====================  ======================  =============================================
 dataset               dtype, shape            meaning

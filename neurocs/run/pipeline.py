@@ -2,10 +2,10 @@
 
 A stage is a :class:`StageSpec` (found through the ``neurocs.stages`` entry points, so the core imports
 no stage). Its key hashes its own config section, the keys of the artifacts it reads, the dataset's
-identity, the fingerprints of the input files it reads (:mod:`neurocs.fingerprint`) and, for a stage that
+identity, the fingerprints of the input files it reads (:mod:`neurocs.run.fingerprint`) and, for a stage that
 reads them, the detections' identity; an unchanged stage is skipped, a changed one re-runs together with
 everything downstream. A published artifact is used only while its files match its manifest
-(:meth:`neurocs.cache.ArtifactRef.check_files`).
+(:meth:`neurocs.run.cache.ArtifactRef.check_files`).
 """
 from __future__ import annotations
 
@@ -20,13 +20,13 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
-from neurocs import collective as D
-from neurocs.cache import ArtifactRef, ArtifactStore
-from neurocs.collective import Shard
-from neurocs.config import PipelineConfig, config_hash, dump_config, to_plain
-from neurocs.fingerprint import data_fingerprints, detections_fingerprint
-# the stage contract lives in the leaf module neurocs.stage; re-exported for callers of neurocs.pipeline
-from neurocs.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
+from neurocs.train import collective as D
+from neurocs.run.cache import ArtifactRef, ArtifactStore
+from neurocs.train.collective import Shard
+from neurocs.run.config import PipelineConfig, config_hash, dump_config, to_plain
+from neurocs.run.fingerprint import data_fingerprints, detections_fingerprint
+# the stage contract lives in the leaf module neurocs.run.stage; re-exported for callers of neurocs.run.pipeline
+from neurocs.run.stage import DataSource, PipelineError, StageContext, StageSpec  # noqa: F401
 
 def discover_stages() -> dict[str, StageSpec]:
     """Stages registered under the ``neurocs.stages`` entry point group, by name."""

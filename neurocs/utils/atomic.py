@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-from neurocs.errors import with_filename
+from neurocs.utils.errors import with_filename
 
 __all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "atomic_torch_save"]
 

@@ -7,7 +7,7 @@ time / peak memory / artifact size. ``summary.json`` holds the full metric set f
 manifest, the stages' own entries such as eval.json, quality.json, analysis.json, the environment, the
 config).
 
-Each stage writes its own section (``StageSpec.report``, :mod:`neurocs.reporting`): the frame here names no
+Each stage writes its own section (``StageSpec.report``, :mod:`neurocs.reports.reporting`): the frame here names no
 stage. The sections are built in stage order, each seeing the figures of those before it; the one that
 holds the run's result (``ReportSection.lead``) comes first, under the headline it gives. Everything is
 read from published artifacts (manifest.json and the files the sections read) -- never a stage's run
@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from neurocs.atomic import atomic_write_text
-from neurocs.config import PipelineConfig, to_plain
-from neurocs.hw import cpu_model
-from neurocs.reporting import Assets, ReportSection, SectionInput, StageData, fmt, read_json
-from neurocs.stage import StageSpec
+from neurocs.utils.atomic import atomic_write_text
+from neurocs.run.config import PipelineConfig, to_plain
+from neurocs.utils.hw import cpu_model
+from neurocs.reports.reporting import Assets, ReportSection, SectionInput, StageData, fmt, read_json
+from neurocs.run.stage import StageSpec
 
 __all__ = ["write_report", "config_differences", "environment", "matmul_gflops"]
 
@@ -49,7 +49,7 @@ def _without_file_list(manifest: dict) -> dict:
 
 def _discover() -> dict[str, StageSpec]:
     try:
-        from neurocs.pipeline import discover_stages
+        from neurocs.run.pipeline import discover_stages
         return discover_stages()
     except Exception:  # noqa: BLE001 -- the report never fails for a stage it cannot load
         return {}
@@ -65,7 +65,7 @@ def _stage_data(cfg: PipelineConfig, records, stages: dict[str, StageSpec]) -> d
             m = {"metrics": r.metrics, "seconds": getattr(r, "seconds", 0.0)}
         out[r.name] = StageData(r.name, r.key, bool(r.ran), path, m or {})
     try:
-        from neurocs.pipeline import pipeline_status
+        from neurocs.run.pipeline import pipeline_status
         statuses = pipeline_status(cfg, stages) if stages else []
     except Exception:  # noqa: BLE001 -- the report never fails for a stage it cannot resolve
         statuses = []
@@ -151,7 +151,7 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
 def config_differences(cfg: PipelineConfig) -> list[tuple[str, Any, Any]]:
     """(key, default, this run's value) for every field that differs from the defaults (the dataclass
     defaults, relative paths resolved against the current folder as ``load_config(None)`` does)."""
-    from neurocs.config import load_config
+    from neurocs.run.config import load_config
     try:
         defaults = load_config(None)
     except Exception:  # noqa: BLE001
@@ -165,7 +165,7 @@ def config_differences(cfg: PipelineConfig) -> list[tuple[str, Any, Any]]:
 def write_report(cfg: PipelineConfig, records=None, measure_environment: bool = True,
                  stages: dict[str, StageSpec] | None = None) -> Path:
     """Write ``<runs_dir>/<name>/report.md`` (+ ``report_assets/``) and ``summary.json`` from the run's
-    records (``neurocs.pipeline.StageRunRecord``; stages missing from them are taken from the config's
+    records (``neurocs.run.pipeline.StageRunRecord``; stages missing from them are taken from the config's
     published artifacts). ``stages``: the registered stages (default: discovered). Returns the report's path."""
     root = Path(cfg.run.runs_dir) / cfg.run.name
     root.mkdir(parents=True, exist_ok=True)

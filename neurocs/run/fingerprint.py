@@ -4,7 +4,7 @@
 A fingerprint hashes, per input, each file's name, size and modification time (``st_mtime_ns``), never
 its bytes: an edited label, a replaced KINS json or a new detections folder changes it, and it costs one
 ``stat`` per file (each frame folder is listed once per call: ``bench/bench_fingerprint.py``, figures in
-docs/DESIGN.md §4). A stage declares what it reads (:class:`neurocs.stage.DataReads`: the splits, the parts of each
+docs/DESIGN.md §4). A stage declares what it reads (:class:`neurocs.run.stage.DataReads`: the splits, the parts of each
 frame, other files); a stage that declares nothing is keyed by every file of every frame folder.
 
 Inputs are named as ``status`` shows them when one changed: ``label_2 (train)`` is the label files of the
@@ -17,7 +17,7 @@ import hashlib
 import os
 from pathlib import Path
 
-from neurocs.stage import FRAME_PARTS, DataReads
+from neurocs.run.stage import FRAME_PARTS, DataReads
 
 __all__ = ["frame_folder", "data_fingerprints", "detections_fingerprint", "file_fingerprint", "FRAME_PARTS"]
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import click
 
-from neurocs.config import ConfigError, PipelineConfig, describe_fields, dump_config, load_config
-from neurocs.errors import DamagedFileError, OutputExistsError, os_error_message
-from neurocs.paths import UserPath, claim_output
+from neurocs.run.config import ConfigError, PipelineConfig, describe_fields, dump_config, load_config
+from neurocs.utils.errors import DamagedFileError, OutputExistsError, os_error_message
+from neurocs.run.paths import UserPath, claim_output
 
 
 def _default_config() -> str | None:
@@ -63,8 +63,8 @@ def _user_error_types() -> tuple[type, ...]:
     """The project's own error types (a user mistake: message, no traceback), plus OSError (a path that
     cannot be read or written). Only modules already imported can have raised theirs."""
     found: list[type] = [ConfigError, OSError, DamagedFileError, OutputExistsError]
-    for mod, names in (("neurocs.kitti", ("KittiFormatError",)), ("neurocs.pipeline", ("PipelineError",)),
-                       ("neurocs.labels_h5", ("LabelFileError",)),
+    for mod, names in (("neurocs.data.kitti", ("KittiFormatError",)), ("neurocs.run.pipeline", ("PipelineError",)),
+                       ("neurocs.data.labels_h5", ("LabelFileError",)),
                        ("neurocs.synth.world", ("SynthConfigError", "WorldPathError"))):
         m = sys.modules.get(mod)
         found += [getattr(m, n) for n in names if m is not None and hasattr(m, n)]
@@ -152,9 +152,9 @@ def main(ctx, config_path, overrides, debug):
 @click.pass_obj
 def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, shard_text, overrides):
     """Run the pipeline: skip fresh stages, run stale or missing ones."""
-    from neurocs import collective as D
-    from neurocs import launch as L
-    from neurocs.pipeline import run_pipeline
+    from neurocs.train import collective as D
+    from neurocs.run import launch as L
+    from neurocs.run.pipeline import run_pipeline
     cfg = obj.load(overrides)
     if nproc > 1 or nnodes > 1 or print_command:
         if shard_text:
@@ -193,10 +193,10 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
         state = f"ran in {r.seconds:.1f} s" if r.ran else "fresh (skipped)"
         click.echo(f"  {r.name:16s} {r.key}  {state}  {r.path}")
     try:
-        from neurocs.report import write_report
+        from neurocs.reports.report import write_report
     except ImportError:
         return
-    from neurocs.pipeline import discover_stages
+    from neurocs.run.pipeline import discover_stages
     if any(r.name in list(discover_stages())[-1:] for r in records):     # the run reached the last stage
         path = write_report(cfg, records)
         click.echo(f"report: {path}")
@@ -207,7 +207,7 @@ def run(obj: _Ctx, stages, force, nproc, nnodes, rdzv_endpoint, print_command, s
 @click.pass_obj
 def status(obj: _Ctx, overrides):
     """Show each stage as fresh, stale, partial or missing."""
-    from neurocs.pipeline import pipeline_status
+    from neurocs.run.pipeline import pipeline_status
     cfg = obj.load(overrides)
     rows = pipeline_status(cfg)
     click.echo(f"run {cfg.run.name!r} in {cfg.run.runs_dir}")
@@ -238,7 +238,7 @@ def config(obj: _Ctx, docs, overrides):
               help="also rewrite this README's headline block (between its results:headline markers)")
 def results_cmd(run_dirs, bench_files, out_file, readme):
     """Write the results document (docs/RESULTS.md) from runs' summary.json (runs/<name>/) and bench JSON."""
-    from neurocs.results import write_results
+    from neurocs.reports.results import write_results
     click.echo(f"wrote {write_results(run_dirs, Path(out_file), bench_files, Path(readme) if readme else None)}")
 
 
@@ -262,7 +262,7 @@ def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, cur
              allow_empty, force):
     """KITTI AP40 / AP11 (2D, BEV, 3D, AOS) of result files against labels, on the CPU."""
     from neurocs import evaluation
-    from neurocs.kitti import KittiFormatError, read_split
+    from neurocs.data.kitti import KittiFormatError, read_split
     json_path = _output_path(json_file, "--json", force) if json_file else None
     pr_path = _output_path(pr_png, "--pr", force) if pr_png else None
     if json_path is not None and pr_path is not None and json_path.resolve() == pr_path.resolve():
@@ -275,7 +275,7 @@ def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, cur
                                    log=lambda s: click.echo(s, err=True), allow_empty=allow_empty)
     click.echo(evaluation.format_table(res))
     if json_path:
-        from neurocs.atomic import atomic_write_text
+        from neurocs.utils.atomic import atomic_write_text
         atomic_write_text(json_path, json.dumps(res.to_json(), indent=2))
     if pr_path:
         evaluation.plot_pr_curves(res, pr_path)
@@ -292,7 +292,7 @@ def eval_cmd(label_dir, result_dir, split_file, json_file, pr_png, protocol, cur
 def synth(obj: _Ctx, out_dir, frames, seed, preview, force, overrides):
     """Generate the synthetic KITTI-format world (and its simulated base detector)."""
     import dataclasses
-    from neurocs.config import check_ranges
+    from neurocs.run.config import check_ranges
     from neurocs.synth import generate_world, write_preview
     full = obj.load(overrides)
     changes = {k: v for k, v in (("frames", frames), ("seed", seed)) if v is not None}
@@ -308,7 +308,7 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, force, overrides):
                                    f"pass --force to replace it (only a world this command wrote is replaced)")
     generate_world(cfg, out, progress=True)  # WorldPathError / SynthConfigError: reported by _Group.invoke
     if preview:
-        from neurocs.kitti import read_split
+        from neurocs.data.kitti import read_split
         ids = read_split(out / "ImageSets" / "train.txt")[:4]
         write_preview(out, out / "preview.png", ids)
         click.echo(f"preview: {out / 'preview.png'}")
@@ -316,7 +316,7 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, force, overrides):
 
 
 @main.command()
-@click.option("--rows", default=None, help="comma-separated row names (default: all; see neurocs/ablate.py)")
+@click.option("--rows", default=None, help="comma-separated row names (default: all; see neurocs/run/ablate.py)")
 @click.option("--out", "out_file", default="runs/ablation", show_default=True, type=UserPath(dir_okay=False),
               help="write <out>.md and <out>.json (new files, tables ablate wrote, or --force)")
 @click.option("--force", is_flag=True, help="replace <out>.md / <out>.json even if ablate did not write them")
@@ -326,9 +326,9 @@ def synth(obj: _Ctx, out_dir, frames, seed, preview, force, overrides):
 @click.pass_obj
 def ablate(obj: _Ctx, rows, out_file, ref_seeds, force, overrides):
     """The paper's ablations on the synthetic world, side by side (AP40 3D Moderate, PnP / + fusion)."""
-    from neurocs import ablate as A
-    from neurocs.paths import claim_outputs
-    from neurocs.pipeline import PipelineError
+    from neurocs.run import ablate as A
+    from neurocs.run.paths import claim_outputs
+    from neurocs.run.pipeline import PipelineError
     out = Path(out_file)
     claim_outputs([out.with_suffix(".json"), out.with_suffix(".md")], force, A.written_by_ablate, "--out")
     try:

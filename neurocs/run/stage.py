@@ -5,7 +5,7 @@
 A stage carries what it knows: its config section, its title, the input paths it needs
 (``check_inputs``, answered before the first stage of a run starts; the checks of a KITTI-layout root that
 several stages share are here: :func:`kitti_root_problems`, :func:`split_file_problems`) and its section
-of the run report (``report``, built from :mod:`neurocs.reporting`), so the frame that runs and reports
+of the run report (``report``, built from :mod:`neurocs.reports.reporting`), so the frame that runs and reports
 stages names none of them.
 """
 from __future__ import annotations
@@ -14,15 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-from neurocs.collective import Shard
+from neurocs.train.collective import Shard
 
 if TYPE_CHECKING:
-    from neurocs.config import PipelineConfig
+    from neurocs.run.config import PipelineConfig
 
 __all__ = ["PipelineError", "DataSource", "DataReads", "FRAME_PARTS", "StageContext", "StageSpec",
            "kitti_root_problems", "split_file_problems"]
 
-# what a stage may read of each frame of a KITTI-layout root (neurocs.fingerprint maps each to its folder)
+# what a stage may read of each frame of a KITTI-layout root (neurocs.run.fingerprint maps each to its folder)
 FRAME_PARTS = ("image", "label", "calib", "masks", "velodyne", "depth")
 
 
@@ -42,7 +42,7 @@ class DataSource:
 
 @dataclass(frozen=True)
 class DataReads:
-    """What a stage reads of the data, for its cache key (:mod:`neurocs.fingerprint`): on a KITTI root the
+    """What a stage reads of the data, for its cache key (:mod:`neurocs.run.fingerprint`): on a KITTI root the
     files of these parts of every frame of these splits; on any root the other ``files``."""
     splits: tuple[str, ...] = ()        # ImageSets names whose frames it reads
     frames: tuple[str, ...] = ()        # parts of each frame it reads (FRAME_PARTS)
@@ -60,7 +60,7 @@ class StageContext:
     key: str                            # this artifact's key
     device: str                         # "cpu" or "cuda"
     progress: bool                      # show progress bars
-    shard: Shard = Shard()              # this process's part of the work (neurocs.collective); Shard() = all of it
+    shard: Shard = Shard()              # this process's part of the work (neurocs.train.collective); Shard() = all of it
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ class StageSpec:
     # the input paths it needs that are missing, one line each naming the path ([] = all there); asked of every
     # stage a run will execute before the first one starts
     check_inputs: Callable[[PipelineConfig, DataSource], list[str]] | None = None
-    # its section of runs/<name>/report.md: neurocs.reporting.SectionInput -> neurocs.reporting.ReportSection
+    # its section of runs/<name>/report.md: neurocs.reports.reporting.SectionInput -> neurocs.reports.reporting.ReportSection
     report: Callable[[Any], Any] | None = None
 
 

@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 
 from neurocs import geometry as geo
-from neurocs import kins, kitti
+from neurocs.data import kins, kitti
 from neurocs.configs.run import DatasetConfig
 
-from neurocs.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
+from neurocs.data.difficulty import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT  # noqa: E402  (the one home)
 NOCS_MARGIN = 0.02  # a 3D point is "inside the box" if its NOCS is within 0.5 + this margin
 MIN_MASK_FRACTION = 0.5  # instance_format kins: fewer instance rows with a mask than this is an error
 
@@ -140,7 +140,7 @@ class Frame:
     instance_ids: np.ndarray | None   # [H, W] int32: 0 background, k = label row k + 1 (visible pixels)
     depth: np.ndarray | None          # [H, W] float32 metres from depth completion, 0 = invalid
     lidar_rect: np.ndarray | None     # [N, 3] Lidar points in the camera frame (z > 0)
-    exact: object | None              # synthetic world only: neurocs.exact.ExactFrame
+    exact: object | None              # synthetic world only: neurocs.data.exact.ExactFrame
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -214,7 +214,7 @@ class KittiDataset:
         return self.train_dir / self.cfg.kins_json
 
     def kins_index(self):
-        """The split's KINS json as a :class:`neurocs.kins.KinsIndex` (parsed once per process)."""
+        """The split's KINS json as a :class:`neurocs.data.kins.KinsIndex` (parsed once per process)."""
         return kins.load_kins(self._kins)
 
     def mask_counts(self) -> dict | None:
@@ -249,7 +249,7 @@ class KittiDataset:
         return self._mask_counts
 
     def check_masks(self) -> dict | None:
-        """:meth:`mask_counts`, raising :class:`~neurocs.kitti.KittiFormatError` when fewer than
+        """:meth:`mask_counts`, raising :class:`~neurocs.data.kitti.KittiFormatError` when fewer than
         ``MIN_MASK_FRACTION`` of the split's instance rows have a mask (a wrong file or frame link would
         otherwise train on empty masks); a warning names the count when some rows have none."""
         c = self.mask_counts()
@@ -325,7 +325,7 @@ class KittiDataset:
                 lidar = rect[rect[:, 2] > 0.1]
         exact = None
         if self.synthetic:
-            from neurocs.exact import read_exact
+            from neurocs.data.exact import read_exact
             exact = read_exact(self.root, fid)
         return Frame(fid, image, calib, labels, inst, depth, lidar, exact)
 

@@ -1,6 +1,6 @@
 """The synthetic world's exact ground truth outside the KITTI layout: ``<root>/exact/NNNNNN.npz``.
 
-A reader of the data layer (used by ``neurocs.dataset``): opening a frame's exact NOCS needs numpy only,
+A reader of the data layer (used by ``neurocs.data.dataset``): opening a frame's exact NOCS needs numpy only,
 not the world generator nor open3d. The generator (``neurocs.synth.world``) writes these files.
 """
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neurocs import kitti as K
+from neurocs.data import kitti as K
 
 __all__ = ["ExactFrame", "read_exact"]
 

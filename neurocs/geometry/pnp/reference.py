@@ -1,11 +1,11 @@
 """The slow, obviously correct reference beside the fast PnP paths: scipy's ``least_squares`` per object
-(:func:`solve_pnp_reference`); the tests hold both paths of :mod:`neurocs.pnp.solver` against it."""
+(:func:`solve_pnp_reference`); the tests hold both paths of :mod:`neurocs.geometry.pnp.solver` against it."""
 from __future__ import annotations
 
 import numpy as np
 
 from neurocs.geometry import yaw_to_rotation
-from neurocs.pnp.solver import DEFAULT_EPS
+from neurocs.geometry.pnp.solver import DEFAULT_EPS
 
 __all__ = ["solve_pnp_reference"]
 

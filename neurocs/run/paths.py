@@ -13,7 +13,7 @@ from typing import Callable, Iterable
 
 import click
 
-from neurocs.errors import OutputExistsError
+from neurocs.utils.errors import OutputExistsError
 
 __all__ = ["UserPath", "claim_output", "claim_outputs"]
 

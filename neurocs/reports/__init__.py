@@ -1,0 +1,1 @@
+"""Reports: the run report and its sections, the results document written from runs."""

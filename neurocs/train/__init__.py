@@ -1,0 +1,1 @@
+"""Training runs: their bookkeeping (checkpoints, metrics), collectives across workers, TensorBoard."""

@@ -1,0 +1,2 @@
+"""Utilities every layer uses: atomic writes, errors naming their file, seeds, hardware facts,
+progress bars."""
