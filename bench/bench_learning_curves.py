@@ -62,16 +62,16 @@ def run_point(config: str | None, overrides: list[str]) -> dict:
 
 
 def plot(points: dict, out: Path) -> None:
-    from neurocs.data import kitti
-    from neurocs import viz
+    from neurocs import charts
+    fig, (a, b) = charts.figure(2, panel_size=(4.4, 2.9))
     err = {name: ([c[0] for c in p["val_err_curve"]], [c[1] for c in p["val_err_curve"]]) for name, p in points.items()}
-    a = viz.line_plot(err, "student val NOCS error vs training steps", "steps", "median cm", size=(480, 300))
+    charts.line_chart(a, err, "student val NOCS error vs training steps", "steps", "median cm")
     xs = [p["train_instances"] for p in points.values()]
     order = np.argsort(xs)
     ap = {v: (np.asarray(xs)[order], np.asarray([p["ap"].get(v, np.nan) for p in points.values()])[order])
           for v in ("base", "pnp", "pnp_fusion", "base_rescored")}
-    b = viz.line_plot(ap, "AP40 3D Mod vs training instances", "train instances", "AP40", size=(480, 300))
-    kitti.write_png(out.with_suffix(".png"), viz.mosaic([a, b], cols=2))
+    charts.line_chart(b, ap, "AP40 3D Mod vs training instances", "train instances", "AP40")
+    charts.save(fig, out.with_suffix(".png"))
 
 
 def markdown(points: dict, env: str) -> str:

@@ -33,7 +33,7 @@ from neurocs.configs.stage1 import Stage1Config  # noqa: E402
 from neurocs.configs.stage2 import Stage2Config  # noqa: E402
 from neurocs.configs.synth import SynthConfig  # noqa: E402
 from neurocs.data.dataset import KittiDataset  # noqa: E402
-from stage2_labels.render_labels import render_views, write_label_file  # noqa: E402
+from stage2_labels.render_labels import LabelJob, render_views, write_label_file  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))      # bench_stage1's timing helpers
 
@@ -88,11 +88,11 @@ def main():
             model.kernels = kern
             path = Path(tmp) / f"labels_train_{kern}.h5"
             with torch.inference_mode():
-                st = write_label_file(path, ds, model, split="train", map_size=args.map_size,
-                                      box_enlarge=s2.box_enlarge, encoder_enlarge=s2.box_enlarge, crop_size=crop,
-                                      n_samples=args.n_samples, batch_instances=args.batch, stage1_key="bench",
-                                      config_yaml="bench\n", compression_level=s2.compression_level, progress=False,
-                                      **kw)
+                job = LabelJob(map_size=args.map_size, box_enlarge=s2.box_enlarge, encoder_enlarge=s2.box_enlarge,
+                               crop_size=crop, n_samples=args.n_samples, batch_instances=args.batch,
+                               compression_level=s2.compression_level, **kw)
+                st = write_label_file(path, ds, model, job, split="train", stage1_key="bench", config_yaml="bench\n",
+                                      progress=False)
             rates[kern] = st.num_instances / st.seconds
             print(f"  {name:18s} {st.num_instances} instances in {st.seconds:.2f} s: {rates[kern]:.1f} inst/s"
                   f"  ({st.num_instances * args.map_size ** 2 / st.seconds / 1e3:.1f} k rendered pixels/s); "

@@ -189,8 +189,7 @@ DEFAULT_CELL = "(the config's default)"
 
 
 def write_outputs(out: Path, result: dict) -> None:
-    from neurocs import viz
-    import cv2
+    from neurocs import charts
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.partial")
     tmp.write_text(json.dumps(result, indent=1))
@@ -215,14 +214,13 @@ def write_outputs(out: Path, result: dict) -> None:
                 e = "n/a" if v["nocs_err_cm_median"] is None else f"{v['nocs_err_cm_median']:.2f}"
                 lines.append(f"| {s} | {b} | {v['n']} | {e} | {v['mask_iou']:.3f} | {100 * v['few_points_frac']:.1f} % |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    series = {r["name"]: ([c["seconds"] for c in r["curve"]], [c["nocs_err_cm_median"] for c in r["curve"]])
-              for r in result["candidates"]}
-    a = viz.line_plot(series, "val NOCS error vs training seconds (float32)", "training s", "cm (median)",
-                      size=(560, 320), log_y=True)
-    series = {r["name"]: ([c["seconds"] for c in r["curve"]], [c["mask_iou"] for c in r["curve"]])
-              for r in result["candidates"]}
-    b = viz.line_plot(series, "val mask IoU vs training seconds", "training s", "mask IoU", size=(560, 320))
-    cv2.imwrite(str(out.with_suffix(".png")), cv2.cvtColor(np.concatenate([a, b], 1), cv2.COLOR_RGB2BGR))
+    fig, (a, b) = charts.figure(2, panel_size=(5.0, 3.0))
+    charts.line_chart(a, {r["name"]: ([c["seconds"] for c in r["curve"]], [c["nocs_err_cm_median"] for c in r["curve"]])
+                          for r in result["candidates"]},
+                      "val NOCS error vs training seconds (float32)", "training s", "cm (median)", log_y=True)
+    charts.line_chart(b, {r["name"]: ([c["seconds"] for c in r["curve"]], [c["mask_iou"] for c in r["curve"]])
+                          for r in result["candidates"]}, "val mask IoU vs training seconds", "training s", "mask IoU")
+    charts.save(fig, out.with_suffix(".png"))
 
 
 def main(argv=None) -> int:

@@ -5,7 +5,7 @@ layering test checks it):
 * ``neurocs.geometry``   camera / box / NOCS conventions (the package itself), ``iou`` (3D IoU), ``pnp`` (4-DoF PnP);
   ``neurocs.configs``    the typed config sections
 * ``neurocs.data``       KITTI / KINS files, the dataset and its crops, the label HDF5, splits, exact NOCS;
-  ``neurocs.viz``        pictures (NOCS maps, boxes, grids, plots)
+  ``neurocs.viz``        pictures (NOCS maps, boxes, grids); ``neurocs.charts`` every chart (matplotlib: PNG + SVG)
 * ``neurocs.evaluation`` the KITTI AP evaluator
 * ``neurocs.synth``      the synthetic world; ``neurocs.train`` training-run bookkeeping, collectives, TensorBoard
 * ``neurocs.run``        configuration, the stage contract, the artifact cache, the pipeline, the CLI, the

@@ -613,44 +613,8 @@ def format_table(result: EvalResult) -> str:
     return "\n".join(lines)
 
 
-_COLORS = {"easy": (40, 160, 40), "moderate": (230, 140, 0), "hard": (210, 40, 40)}  # RGB
-
-
-def plot_pr_curves(result: EvalResult, path) -> None:
-    """PNG of precision (or orientation similarity) against recall step i/40, one panel per metric and
-    overlap set (rows: iou_0.7, iou_0.5), with Easy/Moderate/Hard curves and AP40 in the legend."""
-    pw, ph, ml, mb, mt, mr = 330, 280, 48, 40, 28, 12
-    metrics = METRICS + ("aos",)
-    img = np.full((ph * len(GROUPS), pw * len(metrics), 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    x_rec = np.linspace(0.0, 1.0, N_SAMPLE_PTS)
-    for r, g in enumerate(GROUPS):
-        for c, m in enumerate(metrics):
-            x0, y0 = c * pw + ml, r * ph + mt
-            w, h = pw - ml - mr, ph - mt - mb
-            cv2.rectangle(img, (x0, y0), (x0 + w, y0 + h), (0, 0, 0), 1)
-            for t in (0.0, 0.25, 0.5, 0.75, 1.0):
-                xt, yt = int(x0 + t * w), int(y0 + h - t * h)
-                cv2.line(img, (xt, y0 + h), (xt, y0 + h + 4), (0, 0, 0), 1)
-                cv2.line(img, (x0 - 4, yt), (x0, yt), (0, 0, 0), 1)
-                cv2.line(img, (xt, y0), (xt, y0 + h), (225, 225, 225), 1)
-                cv2.line(img, (x0, yt), (x0 + w, yt), (225, 225, 225), 1)
-                cv2.putText(img, f"{t:.2g}", (xt - 9, y0 + h + 16), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-                cv2.putText(img, f"{t:.2g}", (x0 - 30, yt + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-            mo = result.min_overlaps.get(g, {}).get("bbox" if m == "aos" else m, float("nan"))
-            title = f"{result.current_class} {m} @ IoU {mo:.2f}"
-            cv2.putText(img, title, (x0, y0 - 9), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-            cv2.putText(img, "recall", (x0 + w // 2 - 20, y0 + h + 32), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-            cv2.putText(img, "prec" if m != "aos" else "OS", (c * pw + 2, y0 + (3 * h) // 8 + 4), font, 0.4,
-                        (0, 0, 0), 1, cv2.LINE_AA)
-            for k, d in enumerate(DIFFICULTIES):
-                y = np.asarray(result.curves[g][m][d]["precision"], np.float64)
-                ok = np.isfinite(y)
-                if ok.sum() >= 2:
-                    pts = np.stack([x0 + x_rec[ok] * w, y0 + h - np.clip(y[ok], 0, 1) * h], 1)
-                    cv2.polylines(img, [np.round(pts).astype(np.int32)], False, _COLORS[d], 2, cv2.LINE_AA)
-                v = result.ap40[g][m][d]
-                cv2.line(img, (x0 + w - 136, y0 + 12 + 15 * k), (x0 + w - 120, y0 + 12 + 15 * k), _COLORS[d], 2)
-                cv2.putText(img, f"{d[0].upper()}: AP40 {v:6.2f}", (x0 + w - 116, y0 + 16 + 15 * k), font, 0.38,
-                            (0, 0, 0), 1, cv2.LINE_AA)
-    write_png(path, img)
+def plot_pr_curves(result: EvalResult, path) -> list[Path]:
+    """``path`` (PNG) and its SVG: precision (or orientation similarity) against recall step i/40, one panel
+    per metric and overlap set (rows: iou_0.7, iou_0.5), Easy / Moderate / Hard with AP40 in the legend."""
+    from neurocs import charts
+    return charts.save(charts.pr_curves(result, METRICS + ("aos",), GROUPS, DIFFICULTIES), path)

@@ -13,7 +13,7 @@ import cv2
 from neurocs import geometry as geo
 
 __all__ = ["COLORS", "draw_boxes_3d", "draw_boxes_2d", "bev_image", "nocs_to_rgb", "mosaic", "put_label",
-           "legend", "titled_grid", "line_plot", "SERIES_COLORS"]
+           "legend", "titled_grid"]
 
 COLORS = {  # RGB
     "gt": (40, 200, 60), "base": (240, 80, 40), "solved": (40, 140, 255), "fused": (230, 40, 230),
@@ -278,89 +278,3 @@ def titled_grid(rows, col_titles, row_titles=None, pad: int = 2, title_height: i
             x += ws[c] + pad
         y += hs[r] + pad
     return out
-
-
-SERIES_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-                 (227, 119, 194), (127, 127, 127)]
-
-
-def _nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
-    if not np.isfinite(lo) or not np.isfinite(hi) or hi <= lo:
-        return np.array([lo])
-    raw = (hi - lo) / max(n - 1, 1)
-    mag = 10 ** np.floor(np.log10(raw))
-    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=raw)
-    return np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)
-
-
-def line_plot(series, title: str = "", xlabel: str = "", ylabel: str = "", size=(420, 260),
-              log_y: bool = False) -> np.ndarray:
-    """A small line chart (OpenCV only): series = {name: (x [N], y [N])}; non-finite points are skipped
-    (and non-positive ones with ``log_y``). Axes with ticks, a legend of the series names at the top
-    right, the title above. Returns RGB uint8 ``[size[1], size[0], 3]``."""
-    W, Hh = int(size[0]), int(size[1])
-    ml, mr, mt, mb = 52, 10, 24, 34
-    img = np.full((Hh, W, 3), 255, np.uint8)
-    pw, ph = W - ml - mr, Hh - mt - mb
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    clean = {}
-    for name, (xs, ys) in series.items():
-        xs, ys = np.asarray(xs, np.float64).ravel(), np.asarray(ys, np.float64).ravel()
-        if xs.shape != ys.shape:
-            raise ValueError(f"line_plot {title!r}: series {name!r} has {xs.size} x and {ys.size} y values")
-        ok = np.isfinite(xs) & np.isfinite(ys) & ((ys > 0) if log_y else True)
-        if ok.any():
-            clean[name] = (xs[ok], np.log10(ys[ok]) if log_y else ys[ok])
-    cv2.rectangle(img, (ml, mt), (ml + pw, mt + ph), (0, 0, 0), 1)
-    if title:
-        t, sc = _fit_text(title, W - 8, 0.45)
-        cv2.putText(img, t, (ml, mt - 8), font, sc, (0, 0, 0), 1, cv2.LINE_AA)
-    if xlabel:
-        cv2.putText(img, xlabel, (ml + pw // 2 - _text_width(xlabel, 0.38) // 2, Hh - 5), font, 0.38, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-    if ylabel:
-        cv2.putText(img, ylabel, (2, mt - 8 if not title else mt + 12), font, 0.33, (90, 90, 90), 1, cv2.LINE_AA)
-    if not clean:
-        cv2.putText(img, "no data", (ml + pw // 2 - 25, mt + ph // 2), font, 0.45, (120, 120, 120), 1, cv2.LINE_AA)
-        return img
-    allx = np.concatenate([v[0] for v in clean.values()])
-    ally = np.concatenate([v[1] for v in clean.values()])
-    x0, x1 = float(allx.min()), float(allx.max())
-    y0, y1 = float(ally.min()), float(ally.max())
-    if x1 <= x0:                       # one x value: show it against 0 (e.g. one validation epoch)
-        x0, x1 = (0.0, x1) if x1 > 0 else (x0 - 0.5, x1 + 0.5)
-    if y1 <= y0:
-        y0, y1 = y0 - (abs(y0) * 0.1 + 0.5), y1 + (abs(y1) * 0.1 + 0.5)
-    span = y1 - y0
-    y0, y1 = y0 - 0.05 * span, y1 + 0.05 * span
-
-    def px(x, y):
-        return np.stack([ml + (np.asarray(x) - x0) / (x1 - x0) * pw, mt + ph - (np.asarray(y) - y0) / (y1 - y0) * ph], -1)
-
-    for t in _nice_ticks(x0, x1):
-        u = int(round(px(t, y0)[0]))
-        cv2.line(img, (u, mt), (u, mt + ph), (230, 230, 230), 1)
-        cv2.line(img, (u, mt + ph), (u, mt + ph + 4), (0, 0, 0), 1)
-        lab = f"{t:g}"
-        cv2.putText(img, lab, (u - _text_width(lab, 0.33) // 2, mt + ph + 15), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
-    yt = np.arange(np.ceil(y0), np.floor(y1) + 1) if log_y and y1 - y0 >= 1 else _nice_ticks(y0, y1)
-    for t in yt:
-        v = int(round(px(x0, t)[1]))
-        cv2.line(img, (ml, v), (ml + pw, v), (230, 230, 230), 1)
-        cv2.line(img, (ml - 4, v), (ml, v), (0, 0, 0), 1)
-        lab = f"{10 ** t:.3g}" if log_y else f"{t:.4g}"
-        cv2.putText(img, lab, (max(1, ml - 6 - _text_width(lab, 0.33)), v + 4), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
-    for k, (name, (xs, ys)) in enumerate(clean.items()):
-        col = SERIES_COLORS[k % len(SERIES_COLORS)]
-        pts = np.round(px(xs, ys)).astype(np.int32)
-        if len(pts) == 1:
-            cv2.circle(img, tuple(int(v) for v in pts[0]), 3, col, -1, cv2.LINE_AA)
-        else:
-            cv2.polylines(img, [pts], False, col, 2, cv2.LINE_AA)
-            if len(pts) <= 12:
-                for p in pts:
-                    cv2.circle(img, tuple(int(v) for v in p), 2, col, -1, cv2.LINE_AA)
-        lx, ly = ml + pw - 8 - _text_width(str(name), 0.35) - 18, mt + 12 + 13 * k
-        cv2.line(img, (lx, ly - 4), (lx + 14, ly - 4), col, 2)
-        cv2.putText(img, str(name), (lx + 18, ly), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    return img

@@ -61,10 +61,13 @@ METRICS = "metrics.jsonl"
 # Config -> objects
 # ----------------------------------------------------------------------------------------------------
 def model_kwargs_from_section(sec) -> dict:
-    return {"levels": list(sec.levels), "feat_dim": sec.feat_dim, "num_bases": sec.num_bases, "hidden": sec.hidden,
-            "crop_size": sec.crop_size, "deform": sec.deform, "density_activation": sec.density_activation,
-            "mlp_layers": sec.mlp_layers, "grid_init_std": sec.grid_init_std, "encoder_width": sec.encoder_width,
-            "interp": sec.interp, "kernels": sec.kernels}
+    """The ShapeModel constructor's arguments, each the Stage1Config field of the same name (the model's
+    signature is the list: a new model argument needs a config field, which the test checks)."""
+    import inspect
+    names = [n for n in inspect.signature(ShapeModel.__init__).parameters if n != "self"]
+    kw = {n: getattr(sec, n) for n in names}
+    kw["levels"] = list(kw["levels"])
+    return kw
 
 
 def build_model(sec, seed: int) -> ShapeModel:

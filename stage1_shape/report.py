@@ -31,11 +31,11 @@ def section(inp: SectionInput) -> ReportSection:
     recs = [r for r in s.jsonl("metrics.jsonl") if "loss" in r]
     if recs:
         terms = [k for k in ("occ", "rgb", "lidar", "depth", "kl", "prior") if any(k in r for r in recs)]
-        img = learning_curves(recs, "step", [("total loss", ["loss"], True), ("loss terms (unweighted)", terms, True),
+        fig = learning_curves(recs, "step", [("total loss", ["loss"], True), ("loss terms (unweighted)", terms, True),
                                              ("learning-rate factor", ["lr_factor"], False),
                                              ("training rays/s", ["rays_per_s"], False)])
-        if img is not None:
-            lines += [f"![stage 1 learning curves]({assets.draw(img, 'stage1_curves.png')})",
+        if fig is not None:
+            lines += [f"![stage 1 learning curves]({assets.chart(fig, 'stage1_curves.png')})",
                       "*Stage-1 learning curves* (from metrics.jsonl)", ""]
     add_pictures(lines, assets, s, ["previews/*.png"], "Stage-1 preview: crop | mask | occupancy | RGB | NOCS | exact NOCS", 4)
     return ReportSection(lines)

@@ -33,7 +33,7 @@ from neurocs.run.stage import DataReads, DataSource, StageContext, StageSpec, ki
 from neurocs.data.splits import imageset_of
 from stage2_labels import quality as Q
 from stage2_labels import report
-from stage2_labels.render_labels import shard_file, shard_files, write_label_file
+from stage2_labels.render_labels import LabelJob, shard_file, shard_files, write_label_file
 
 __all__ = ["STAGE", "run", "stage1_key_of"]
 
@@ -99,17 +99,14 @@ def _label_writer(ctx: StageContext):
         enc_enlarge = float(meta.get("box_enlarge", sec.box_enlarge))
         s1key = stage1_key_of(s1)
     config_yaml = yaml.safe_dump(to_plain(sec), sort_keys=True)
+    job = LabelJob.from_config(sec, crop_size, enc_enlarge)
 
     def write(split, ds, path, **kw):
         with torch.inference_mode(), _names_file(path):
             return write_label_file(
-                path, ds, model, split=split, map_size=sec.map_size, box_enlarge=sec.box_enlarge,
-                encoder_enlarge=enc_enlarge, crop_size=crop_size, n_samples=sec.n_samples,
-                batch_instances=sec.batch_instances, stage1_key=s1key, config_yaml=config_yaml,
-                compression_level=sec.compression_level, device=ctx.device, progress=ctx.progress,
-                stop_transmittance=sec.stop_transmittance, color_min_weight=sec.color_min_weight,
-                extra_attrs={"imageset": split, "data_identity": ctx.data.identity, "label_source": sec.label_source},
-                source=sec.label_source, **kw)
+                path, ds, model, job, split=split, stage1_key=s1key, config_yaml=config_yaml, device=ctx.device,
+                progress=ctx.progress, **kw,
+                extra_attrs={"imageset": split, "data_identity": ctx.data.identity, "label_source": sec.label_source})
     return write
 
 

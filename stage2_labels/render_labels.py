@@ -49,7 +49,7 @@ from neurocs.data.dataset import InstanceView, KittiDataset, crop_pixel_centres,
 
 __all__ = [
     "LabelMaps", "render_label_maps", "render_views", "visible_mask_map",
-    "WriteStats", "write_label_file", "partial_path", "shard_file", "shard_files",
+    "WriteStats", "LabelJob", "write_label_file", "partial_path", "shard_file", "shard_files",
 ]
 
 
@@ -273,16 +273,37 @@ def _write_rows(f, sl: slice, lab_views: list, maps, S: int) -> None:
     f.flush()
 
 
-def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: str, map_size: int,
-                     box_enlarge: float, encoder_enlarge: float, crop_size: int, n_samples: int,
-                     batch_instances: int, stage1_key: str, config_yaml: str, compression_level: int = 4,
-                     device="cpu", progress: bool = True, on_progress: Callable[[int], None] | None = None,
-                     extra_attrs: dict | None = None, source: str = "nerf", shard: tuple[int, int] = (0, 1),
-                     merge_from: Sequence[Path] = (), stop_transmittance: float = 0.0,
-                     color_min_weight: float = -1.0) -> WriteStats:
+@dataclass(frozen=True)
+class LabelJob:
+    """What a label file holds and how it is rendered: stage 2's section plus what stage 1's model fixes
+    (:meth:`from_config`). ``source`` "nerf" renders the model; "lidar" / "completion" write the raw maps."""
+    map_size: int
+    box_enlarge: float
+    encoder_enlarge: float
+    crop_size: int
+    n_samples: int
+    batch_instances: int = 16
+    compression_level: int = 4
+    source: str = "nerf"
+    stop_transmittance: float = 0.0
+    color_min_weight: float = -1.0
+
+    @staticmethod
+    def from_config(sec, crop_size: int, encoder_enlarge: float) -> "LabelJob":
+        """The job of a Stage2Config; crop_size / encoder_enlarge: the stage-1 model's encoder crops."""
+        return LabelJob(map_size=sec.map_size, box_enlarge=sec.box_enlarge, encoder_enlarge=float(encoder_enlarge),
+                        crop_size=int(crop_size), n_samples=sec.n_samples, batch_instances=sec.batch_instances,
+                        compression_level=sec.compression_level, source=sec.label_source,
+                        stop_transmittance=sec.stop_transmittance, color_min_weight=sec.color_min_weight)
+
+
+def write_label_file(path: str | Path, dataset: KittiDataset, model, job: LabelJob, *, split: str,
+                     stage1_key: str, config_yaml: str, device="cpu", progress: bool = True,
+                     on_progress: Callable[[int], None] | None = None, extra_attrs: dict | None = None,
+                     shard: tuple[int, int] = (0, 1), merge_from: Sequence[Path] = ()) -> WriteStats:
     """Render every instance of ``dataset`` into the label file ``path`` (resumable; see module docstring).
 
-    source "nerf" renders the stage-1 ``model``; "lidar" / "completion" write the raw alternatives instead
+    job.source "nerf" renders the stage-1 ``model``; "lidar" / "completion" write the raw alternatives instead
     (:func:`raw_label_maps`; model unused, the dataset must load Lidar / depth) — the paper's "w/o NeRF" rows.
 
     shard (i, n) with n > 1: render only the contiguous block i of n of the fixed batches
@@ -291,7 +312,7 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     are copied into this file before rendering what is still missing. Since the batches are fixed, a file
     merged from any number of parts holds exactly the arrays of an unsharded run.
 
-    stop_transmittance / color_min_weight: the fused CPU renderer's shortcuts (:func:`render_label_maps`;
+    job.stop_transmittance / color_min_weight: the fused CPU renderer's shortcuts (:func:`render_label_maps`;
     the defaults evaluate every sample).
 
     on_progress(k) is called after the k-th batch of this call has been written and flagged done (the one
@@ -301,15 +322,16 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
     t0 = time.time()
     path = Path(path)
     part = partial_path(path)
-    S = int(map_size)
-    B = max(1, int(batch_instances))
+    S = int(job.map_size)
+    B = max(1, int(job.batch_instances))
+    box_enlarge, encoder_enlarge, source = job.box_enlarge, job.encoder_enlarge, job.source
     refs = dataset.instance_refs()
     n = len(refs)
     resumed = part.exists()
     if resumed:
         f = _open_partial(part, n, S, stage1_key, config_yaml, refs)
     else:
-        f = labels_h5.create_label_file(part, n, S, split, stage1_key, config_yaml, compression_level)
+        f = labels_h5.create_label_file(part, n, S, split, stage1_key, config_yaml, job.compression_level)
         if n:
             f["frame_id"][...] = np.array([r[0].encode() for r in refs], dtype="S6")
             f["row"][...] = np.array([r[1] for r in refs], np.int32)
@@ -339,8 +361,8 @@ def write_label_file(path: str | Path, dataset: KittiDataset, model, *, split: s
             enc_views = lab_views if encoder_enlarge == box_enlarge else [
                 instance_view(frames[refs[i][0]], refs[i][1], encoder_enlarge) for i in idx]
             if source == "nerf":
-                maps = render_views(model, enc_views, lab_views, S, crop_size, n_samples, device,
-                                    stop_transmittance=stop_transmittance, color_min_weight=color_min_weight)
+                maps = render_views(model, enc_views, lab_views, S, job.crop_size, job.n_samples, device,
+                                    stop_transmittance=job.stop_transmittance, color_min_weight=job.color_min_weight)
             else:
                 maps = raw_label_maps(lab_views, S, source)
             _write_rows(f, slice(idx[0], idx[-1] + 1), lab_views, maps, S)

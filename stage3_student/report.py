@@ -34,14 +34,14 @@ def section(inp: SectionInput) -> ReportSection:
     lines += [f"Artifact: {artifact_link(root, s)}; curves: {artifact_link(root, s, 'metrics.jsonl')}.", ""]
     recs = s.jsonl("metrics.jsonl")
     if recs:
-        img = learning_curves(recs, "epoch", [
+        fig = learning_curves(recs, "epoch", [
             ("training losses", [k for k in ("loss", "mask", "nocs", "score") if any(k in r for r in recs)], True),
             ("uncertainty NLL", ["unc"], False),
             ("val NOCS error median, cm", ["exact_nocs_err_cm_median", "labels_nocs_err_cm_median"], False),
             ("val mask IoU / score rho", ["exact_mask_iou", "exact_score_spearman"], False),
             ("learning rate", ["lr"], False), ("crops/s", ["crops_per_s"], False)])
-        if img is not None:
-            lines += [f"![stage 3 learning curves]({assets.draw(img, 'stage3_curves.png')})",
+        if fig is not None:
+            lines += [f"![stage 3 learning curves]({assets.chart(fig, 'stage3_curves.png')})",
                       "*Stage-3 learning curves* (from metrics.jsonl; validation every `stage3.val_every` epochs)", ""]
     add_pictures(lines, assets, s, ["panels*.png", "panels/*.png", "pictures/*.png"],
                  "Student NOCS next to its labels", 4)

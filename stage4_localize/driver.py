@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from neurocs import charts
 from neurocs.data import kitti
 from neurocs.utils.seeds import crossfit_halves
 from neurocs.data.splits import read_holdout
@@ -252,11 +253,13 @@ def error_analysis(ctx: StageContext, sd: SplitDetections, variants: dict, gt: G
                               ("lateral", np.linspace(-1.5, 1.5, 31), "x - x_gt (m)"),
                               ("yaw_err", np.linspace(0, 180, 37), "|yaw error| (deg)"),
                               ("iou3d", np.linspace(0, 1, 21), "3D IoU with GT")):
-        pic = A.histogram_png({n: e[key] for n, e in errs.items()}, edges, f"{split}: {key} of matched detections", label)
-        kitti.write_png(adir / f"{split}_{key}.png", pic)
+        fig, (ax,) = charts.figure(1, panel_size=(5.2, 3.2))
+        charts.histograms(ax, {n: e[key] for n, e in errs.items()}, edges, f"{split}: {key} of matched detections", label)
+        charts.save(fig, adir / f"{split}_{key}.png")
     if "student_nocs" in out:
-        kitti.write_png(adir / f"{split}_nocs_reliability.png",
-                        A.reliability_png(out["student_nocs"]["reliability"], f"{split}: |NOCS error| vs sigma"))
+        fig, (ax,) = charts.figure(1, panel_size=(3.4, 3.2))
+        charts.reliability(ax, out["student_nocs"]["reliability"], f"{split}: |NOCS error| vs sigma")
+        charts.save(fig, adir / f"{split}_nocs_reliability.png")
     return out
 
 

@@ -10,7 +10,7 @@ PACKAGES = ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage
 TOP = {"neurocs.run.cli", "neurocs.run.distributed", "neurocs.run.ablate", "neurocs.reports.report"}     # entry points, experiments
 # what a stage may import of an earlier stage: the model definition it loads (and its renderer)
 # the core's subpackages, bottom (1) to top (docs/DESIGN.md §3); the root package (__version__) is below all
-LAYERS = {"neurocs": 0, "utils": 1, "geometry": 2, "configs": 2, "data": 3, "viz": 3, "evaluation": 4,
+LAYERS = {"neurocs": 0, "utils": 1, "geometry": 2, "configs": 2, "data": 3, "viz": 3, "charts": 3, "evaluation": 4,
           "synth": 5, "train": 5, "run": 6, "reports": 7}
 EARLIER_STAGE_OK = {"stage2_labels": {"stage1_shape.checkpoint", "stage1_shape.model", "stage1_shape.render",
                                       "stage1_shape.encoder_input"},

@@ -345,3 +345,19 @@ def test_extract_skips_empty_masks_with_a_warning(world):
     with pytest.warns(UserWarning, match="empty visible mask"):
         recs1, c1 = extract_records(ds, cfg.stage1, False, "test")
     assert recs1 == [] and c1["empty_mask"] == c1["seen"] > 0
+
+
+def test_model_kwargs_are_the_sections_fields_of_the_constructors_arguments():
+    import dataclasses
+    import inspect
+    from neurocs.configs.stage1 import Stage1Config
+    from stage1_shape.checkpoint import build_shape_model, model_kwargs
+    from stage1_shape.driver import model_kwargs_from_section
+    from stage1_shape.model import ShapeModel
+    sec = dataclasses.replace(Stage1Config(), levels=(4, 8), num_bases=2, hidden=16, encoder_width=8)
+    kw = model_kwargs_from_section(sec)
+    assert set(kw) == set(inspect.signature(ShapeModel.__init__).parameters) - {"self"}
+    assert kw["levels"] == [4, 8] and kw["num_bases"] == 2 and kw["kernels"] == sec.kernels
+    # the model built from them is the architecture they name (the checkpoint's kwargs read back)
+    rebuilt = model_kwargs(build_shape_model(kw))
+    assert rebuilt and all(list(v) == kw[k] if k == "levels" else v == kw[k] for k, v in rebuilt.items()), rebuilt

@@ -26,7 +26,7 @@ from stage1_shape.render import rays_for_crop, render_instances, render_rays_ref
 from stage2_labels import quality as Q
 from stage2_labels.driver import STAGE, run
 from stage2_labels.inspect import instance_cloud, inspect_cmd
-from stage2_labels.render_labels import (partial_path, render_label_maps, render_views,
+from stage2_labels.render_labels import (LabelJob, partial_path, render_label_maps, render_views,
                                          write_label_file)
 
 W, H = 160, 64
@@ -133,8 +133,8 @@ def stage1_dir(tmp_path_factory) -> Path:
 
 def _write(world, path, model, *, on_progress=None, B=2, S=12, split="train"):
     ds = KittiDataset(world, split, load_lidar=False, load_depth=False, synthetic=False)
-    return write_label_file(path, ds, model, split=split, map_size=S, box_enlarge=1.1, encoder_enlarge=1.1,
-                            crop_size=16, n_samples=8, batch_instances=B, stage1_key="s1key",
+    job = LabelJob(map_size=S, box_enlarge=1.1, encoder_enlarge=1.1, crop_size=16, n_samples=8, batch_instances=B)
+    return write_label_file(path, ds, model, job, split=split, stage1_key="s1key",
                             config_yaml="stage2: test\n", progress=False, on_progress=on_progress)
 
 

@@ -150,13 +150,6 @@ def test_nocs_record_shrinkage_edges_and_reliability():
     assert rel[0]["mean_abs_err"] == pytest.approx(exp_abs, rel=1e-3)
 
 
-def test_histogram_png_draws_each_series():
-    img = A.histogram_png({"a": np.r_[np.zeros(10), 1.0], "b": np.full(5, 0.5)}, np.linspace(0, 1, 11), "t", "x")
-    assert img.shape == (314, 520, 3) and img.dtype == np.uint8   # one legend row above the axes
-    for col in A.PALETTE[:2]:
-        assert (np.abs(img.astype(int) - col).sum(-1) == 0).any()
-
-
 # ------------------------------------------------------------------ pnp_fusion_ivw and its calibration
 
 def test_robust_mean_square_and_variance_profile():

@@ -88,6 +88,13 @@ class Assets:
         self.items.append(name)
         return f"report_assets/{name}"
 
+    def chart(self, fig, name: str) -> str:
+        """Save a :mod:`neurocs.charts` figure as ``name`` (PNG) with its SVG beside it; the PNG's link."""
+        from neurocs import charts
+        for p in charts.save(fig, self.folder / name):
+            self.items.append(p.name)
+        return f"report_assets/{name}"
+
     def draw(self, img: np.ndarray, name: str) -> str:
         from neurocs.data.kitti import write_png
         write_png(self.folder / name, img)
@@ -143,27 +150,21 @@ def _series(records: list[dict], x_key: str, keys) -> dict[str, tuple[list, list
     return out
 
 
-def learning_curves(records: list[dict], x_key: str, panels: list[tuple[str, list[str], bool]]) -> np.ndarray | None:
-    """One PNG of small line charts from metrics.jsonl records: panels = [(title, keys, log_y)]."""
-    from neurocs import viz
-    imgs, titles = [], []
+def learning_curves(records: list[dict], x_key: str, panels: list[tuple[str, list[str], bool]]):
+    """One figure of small line charts from metrics.jsonl records: panels = [(title, keys, log_y)] -> a
+    :mod:`neurocs.charts` figure (save it with :meth:`Assets.chart`), or None when no panel has data."""
+    from neurocs import charts
+    drawn = []
     for title, keys, log_y in panels:
         s = _series(records, x_key, keys)
-        if not s:
-            continue
-        if log_y and any(min(y) <= 0 for _, y in s.values()):
-            log_y = False
-        imgs.append(viz.line_plot(s, "", x_key, "log" if log_y else "", size=(380, 240), log_y=log_y))
-        titles.append(title)
-    if not imgs:
+        if s:
+            drawn.append((title, s, log_y and not any(min(y) <= 0 for _, y in s.values())))
+    if not drawn:
         return None
-    cols = min(3, len(imgs))
-    rows = [imgs[i:i + cols] for i in range(0, len(imgs), cols)]
-    trows = [titles[i:i + cols] for i in range(0, len(titles), cols)]
-    parts = [viz.titled_grid([r], t) for r, t in zip(rows, trows)]
-    w = max(p.shape[1] for p in parts)
-    parts = [np.pad(p, ((0, 0), (0, w - p.shape[1]), (0, 0)), constant_values=255) for p in parts]
-    return np.concatenate(parts, 0)
+    fig, axes = charts.figure(len(drawn), panel_size=(3.6, 2.4))
+    for ax, (title, s, log_y) in zip(axes, drawn):
+        charts.line_chart(ax, s, title, x_key, "log" if log_y else "", log_y=log_y)
+    return fig
 
 
 @dataclass
