@@ -291,7 +291,7 @@ def test_no_stage_uses_tqdm_directly():
     offenders = []
     for pkg in ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize"):
         for f in (REPO / pkg).rglob("*.py"):
-            if f.name == "progress.py" and f.parent.name == "neurocs":
+            if f.name == "progress.py" and f.parent.name == "utils":
                 continue
             for i, line in enumerate(f.read_text().splitlines(), 1):
                 if re.match(r"\s*(from tqdm import|import tqdm)", line):
