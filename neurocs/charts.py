@@ -11,10 +11,11 @@ order; KITTI's difficulties keep one colour each (:data:`DIFFICULTY_COLORS`).
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
+
+from neurocs.utils.atomic import atomic_path
 
 __all__ = ["PALETTE", "DIFFICULTY_COLORS", "figure", "save", "to_rgb", "line_chart", "histograms",
            "reliability", "pr_curves", "VECTOR_SUFFIX"]
@@ -23,7 +24,7 @@ PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F
 DIFFICULTY_COLORS = {"easy": PALETTE[2], "moderate": PALETTE[0], "hard": PALETTE[1]}
 VECTOR_SUFFIX = ".svg"
 _STYLE = {"font.size": 8, "axes.titlesize": 8.5, "axes.labelsize": 8, "legend.fontsize": 7, "xtick.labelsize": 7,
-          "ytick.labelsize": 7, "axes.grid": True, "grid.color": "#e6e6e6", "grid.linewidth": 0.6,
+          "ytick.labelsize": 7, "axes.grid": True, "axes.axisbelow": True, "grid.color": "#e6e6e6", "grid.linewidth": 0.6,
           "figure.dpi": 110, "savefig.dpi": 110, "svg.hashsalt": "neurocs",
           "svg.fonttype": "none", "lines.linewidth": 1.4}
 
@@ -59,21 +60,12 @@ def figure(panels: int = 1, cols: int | None = None, panel_size=(4.2, 2.7)):
     flat = list(axes.ravel())
     for ax in flat[panels:]:
         ax.set_visible(False)
-    for ax in flat[:panels]:
-        ax.set_prop_cycle(color=list(PALETTE))
-        ax.grid(True, color="#e6e6e6", linewidth=0.6)
-        ax.set_axisbelow(True)
     return fig, flat[:panels]
 
 
 def _atomic(fig, path: Path, **kw) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format=path.suffix[1:], **kw)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 @_styled

@@ -31,6 +31,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +69,17 @@ class LabelSet:
     def __len__(self) -> int:
         return len(self.row)
 
+    @cached_property
+    def _frame_rows(self) -> dict[str, np.ndarray]:
+        """frame id -> the indices of its instances in this set (built once, on first use)."""
+        order = np.argsort(self.frame_id, kind="stable")
+        ids, starts = np.unique(self.frame_id[order], return_index=True)
+        return dict(zip(ids.tolist(), np.split(order, starts[1:])))
+
     def other_boxes(self, i: int) -> np.ndarray:
         """[K, 4] the label 2D boxes of the other instances of instance i's frame (held in this set)."""
-        same = self.frame_id == self.frame_id[i]
-        same[i] = False
-        return self.bbox[same]
+        rows = self._frame_rows[self.frame_id[i]]
+        return self.bbox[rows[rows != i]]
 
     def subset(self, idx) -> "LabelSet":
         """The instances idx (in that order)."""

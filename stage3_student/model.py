@@ -52,6 +52,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from neurocs.data.dataset import crop_pixel_centres, crop_resize, crop_window
+from neurocs.data.kitti import box_iou_2d
 from neurocs.utils.errors import DamagedFileError
 from neurocs.geometry.pnp import jacobian_wrt_t
 
@@ -310,11 +311,7 @@ def box_context(window, bbox, others, crop_size: int) -> np.ndarray:
     if not len(others):
         return out
     b = np.asarray(bbox, np.float64)
-    ix = np.clip(np.minimum(others[:, 2], b[2]) - np.maximum(others[:, 0], b[0]), 0, None)
-    iy = np.clip(np.minimum(others[:, 3], b[3]) - np.maximum(others[:, 1], b[1]), 0, None)
-    area = lambda r: np.clip(r[..., 2] - r[..., 0], 0, None) * np.clip(r[..., 3] - r[..., 1], 0, None)  # noqa: E731
-    inter = ix * iy
-    iou = inter / np.maximum(area(others) + area(b) - inter, 1e-9)
+    iou = box_iou_2d(others, b)[:, 0]
     keep = iou <= SAME_OBJECT_IOU
     if not keep.any():
         return out

@@ -216,6 +216,20 @@ def test_box_context_same_at_train_and_test_and_mirrored_with_the_flip():
     assert Student(**m.kwargs).backbone.conv1.weight.shape[1] == 5 and "box_context" not in Student(crop_size=32).kwargs
 
 
+def test_other_boxes_are_the_frames_other_instances():
+    # interleaved frames: the indexed lookup equals the obvious scan
+    n = 9
+    frame = np.array(["000003", "000001", "000003", "000002", "000001", "000003", "000002", "000007", "000001"])
+    bbox = np.arange(n * 4, dtype=np.float64).reshape(n, 4)
+    ls = LabelSet(path=None, frame_id=frame, row=np.arange(n), window=np.zeros((n, 4)), box=np.zeros((n, 7)),
+                  bbox=bbox, P2=np.zeros((n, 3, 4)), nocs=np.zeros((n, 2, 2, 3), np.float16),
+                  mask=np.zeros((n, 2, 2), np.uint8))
+    for i in range(n):
+        want = bbox[[j for j in range(n) if frame[j] == frame[i] and j != i]]
+        np.testing.assert_array_equal(ls.other_boxes(i), want.reshape(-1, 4))
+    assert ls.other_boxes(7).shape == (0, 4)
+
+
 def test_pretrained_rgb_stem_loads_into_a_box_context_stem(tmp_path):
     src = resnet("resnet18")
     torch.save(src.state_dict(), tmp_path / "r18.pth")

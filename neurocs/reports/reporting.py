@@ -76,7 +76,7 @@ def fmt(v, nd: int = 2, unit: str = "") -> str:
 
 
 class Assets:
-    """Pictures copied (or drawn) into ``report_assets/``; links relative to the report."""
+    """Pictures copied (or charts drawn) into ``report_assets/``; links relative to the report."""
 
     def __init__(self, folder: Path):
         self.folder = folder
@@ -93,12 +93,6 @@ class Assets:
         from neurocs import charts
         for p in charts.save(fig, self.folder / name):
             self.items.append(p.name)
-        return f"report_assets/{name}"
-
-    def draw(self, img: np.ndarray, name: str) -> str:
-        from neurocs.data.kitti import write_png
-        write_png(self.folder / name, img)
-        self.items.append(name)
         return f"report_assets/{name}"
 
 
