@@ -33,10 +33,13 @@ stage2:
   splits: [train]
 
 stage3:
-  backbone: resnet18
+  backbone: resnet18        # the default's student (pipeline.yaml): half width, three stages, 32-channel decoder
+  backbone_width: 32
+  backbone_stages: 3
+  decoder_channels: 32
   crop_size: 64
-  epochs: 64                # ~3,000 steps on the 85 % of the train frames not held out (the default: 48 epochs, 720)
-  lr: 0.002
+  epochs: 64                # ~2,900 steps on the 85 % of the train frames not held out (the default: 50 epochs, ~750)
+  lr: 0.004
   nocs_loss: l1
   val_every: 8
   bf16: auto

@@ -113,8 +113,9 @@ class ShardLoss(torch.nn.Module):
         super().__init__()
         self.model, self.sec, self.opts, self.world = model, sec, opts, int(world)
 
-    def terms(self, batch, normals, gen, dens) -> tuple[LossTerms, object]:
-        """(this rank's shares as LossTerms, the prediction)."""
+    def terms(self, batch, normals, gen, dens, with_score: bool = True) -> tuple[LossTerms, object]:
+        """(this rank's shares as LossTerms, the prediction). ``with_score`` False skips the score targets'
+        PnP and the score loss (a step between ``sec.score_every``-th ones; its score term is 0)."""
         sec, model = self.sec, self.model
         pred = model(batch.crops)
         f = torch.tensor(loss_denominators(batch), dtype=dens.dtype, device=dens.device) / dens   # exactly 1 for one rank
@@ -122,14 +123,14 @@ class ShardLoss(torch.nn.Module):
         ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid, sec.nocs_loss) * f[1]
         lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid) * f[2]
         ls = torch.zeros((), device=lm.device)
-        if sec.score_head:
+        if sec.score_head and with_score:
             tg = pnp_on_batch(pred, batch, sec.size_noise, None, self.opts, gen, normals=normals)
             ls = score_loss(model.predict_iou(pred, tg.jac_map), tg.iou) * f[3]
         total = sec.w_mask * lm + sec.w_nocs * ln + sec.w_unc * lu + sec.w_score * ls
         return LossTerms(total, lm, ln, lu, ls), pred
 
-    def forward(self, batch, normals, gen, dens):
-        t, _ = self.terms(batch, normals, gen, dens)
+    def forward(self, batch, normals, gen, dens, with_score: bool = True):
+        t, _ = self.terms(batch, normals, gen, dens, with_score)
         return self.world * t.total, torch.stack([t.total, t.mask, t.nocs, t.unc, t.score.to(t.total.dtype)]).detach()
 
 
@@ -258,6 +259,7 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     validates and writes checkpoint and metrics; all ranks resume from them."""
     from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     shard = shard if shard.group else C.Shard()
+    score_step(sec, 0)                                            # a bad score_every fails before any work
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seeds.stage3_init_seed(seed))
     model = build_student(sec, device).to(device).to(memory_format=torch.channels_last)
@@ -329,22 +331,26 @@ def _train_epoch(loss_fn, opt, images: ImageCache, labels: LabelSet, sec, epoch:
     rng = seeds.rng(seed, epoch, 11)
     gen = torch.Generator().manual_seed(seeds.stage3_pnp_seed(seed, epoch, shard.index))
     total = steps_per_epoch * sec.epochs
-    sums, n = np.zeros(5), 0
+    sums, n, n_score = np.zeros(5), 0, 0
     t0 = time.perf_counter()
     for k, batch in enumerate(loader):
+        step = epoch * steps_per_epoch + k
         for g in opt.param_groups:
-            g["lr"] = sec.lr * lr_factor(epoch * steps_per_epoch + k, total, sec.warmup_frac)
-        vals = train_step(loss_fn, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard)
+            g["lr"] = sec.lr * lr_factor(step, total, sec.warmup_frac)
+        scored = score_step(sec, step)
+        vals = train_step(loss_fn, opt, batch.to(device), loader.global_sizes[k], rng, gen, sec, shard, scored)
         if ema is not None:
             ema.update_parameters(ema_source(loss_fn))
         if not np.isfinite(vals[0]):
             raise FloatingPointError(f"stage 3: non-finite loss at epoch {epoch} step {k}: {vals.tolist()}")
         sums += vals
         n += 1
+        n_score += int(scored)
         bar.update(1)
         bar.set_postfix(loss=f"{sums[0] / n:.4f}")
     dt = time.perf_counter() - t0
     avg = sums / max(n, 1)
+    avg[4] = sums[4] / max(n_score, 1)        # the score term averages over the steps that trained it
     rec = {"epoch": epoch + 1, "loss": float(avg[0]), "mask": float(avg[1]), "nocs": float(avg[2]),
            "unc": float(avg[3]), "score": float(avg[4]), "lr": float(opt.param_groups[0]["lr"]), "seconds": dt,
            "crops_per_s": n * sec.batch_size / max(dt, 1e-9), "data_wait_frac": loader.wait_s / max(dt, 1e-9)}
@@ -359,17 +365,28 @@ def ema_source(loss_fn) -> Student:
     return inner.model
 
 
+def score_step(sec, step: int) -> bool:
+    """Whether global step ``step`` trains the score head: every ``sec.score_every``-th step (0, k, 2k, …)
+    when it is on. The same on every rank (a function of the step alone), so DDP's ranks agree on which
+    parameters take part."""
+    if sec.score_every < 1:
+        raise ValueError(f"stage3.score_every = {sec.score_every}: must be at least 1")
+    return bool(sec.score_head) and step % sec.score_every == 0
+
+
 def train_step(loss_fn, opt, batch, global_size: int, rng: np.random.Generator, gen: torch.Generator, sec,
-               shard: C.Shard) -> np.ndarray:
+               shard: C.Shard, with_score: bool = True) -> np.ndarray:
     """One optimizer step on this rank's rows of a global batch of ``global_size`` crops. Every rank draws
-    the global batch's size noise (same rng) and keeps its rows. Returns the global (total, mask, nocs,
-    unc, score): the sum of the ranks' shares."""
+    the global batch's size noise (same rng; drawn on every step, so the stream does not depend on
+    ``sec.score_every``) and keeps its rows. ``with_score`` False skips the score targets' PnP and the
+    score loss (the score head's parameters get no gradient and AdamW leaves them as they are). Returns the
+    global (total, mask, nocs, unc, score): the sum of the ranks' shares."""
     a, b = C.shard_range(global_size, shard.index, shard.count)
     normals = rng.standard_normal((global_size, 3))[a:b] if sec.score_head else None
     pixels = float(global_size * batch.mask.shape[1] * batch.mask.shape[2])
     valid = float(C.all_reduce_sum(batch.nocs_valid.sum().double().cpu().reshape(1), shard)[0])
     dens = torch.tensor([pixels, max(valid, 1.0), max(valid, 1.0), float(global_size)], device=batch.crops.device)
-    loss, share = loss_fn(batch, normals, gen, dens)
+    loss, share = loss_fn(batch, normals, gen, dens, with_score)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

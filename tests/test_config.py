@@ -25,6 +25,11 @@ def test_synthetic_long_config_loads():
     cfg = load_config(REPO / "configs" / "synthetic_long.yaml")
     assert cfg.synth.frames == 600 and cfg.stage3.epochs == 64 and cfg.stage3.bf16 == "auto"
     assert Path(cfg.run.runs_dir) == REPO / "runs"
+    # the long config is the default's student trained longer on a larger world: only the epochs (and the
+    # validation interval) differ from pipeline.yaml's stage 3
+    default = load_config(REPO / "pipeline.yaml").stage3
+    differ = {k for k in default.__dataclass_fields__ if getattr(default, k) != getattr(cfg.stage3, k)}
+    assert differ == {"epochs", "val_every"}, differ
 
 
 def test_overrides_and_types(tmp_path):

@@ -66,3 +66,22 @@ def test_student_bench_table_one_row_per_candidate():
     assert "## The student's learning per CPU-second (levers): `student_r1.json`" in md
     assert "| w32 | `stage3.backbone_width=32` | 0.85 | 66.0 | 690 | 335 | 16.55 | 84.7 | 0.781 | 1.3 % | – |" in md
     assert "201 GFLOP/s (shared: helpers)" in md
+
+
+def test_ablation_rows_are_tabled_from_the_ablate_json(tmp_path):
+    from neurocs.run.ablate import write_results as write_ablation
+    from neurocs.reports.results import write_results as write_doc
+    row = lambda fus, **k: {"title": "t", "pnp": 5.0, "pnp_fusion": fus, "base": 16.0, "oracle_pnp_fusion": 40.0,  # noqa: E731
+                            "seed": 0, "labels_cm": 5.8, "labels_coverage": 0.98, "student_cm": 15.0, **k}
+    res = {"M": row(12.0), "noKL": row(7.0, title="without the KL term"),
+           "M@seed1": row(14.0, seed=1, replicate_of="M"), "M@seed2": row(10.0, seed=2, replicate_of="M")}
+    write_ablation(res, tmp_path / "abl")
+    out = write_doc([], tmp_path / "R.md", ablation_files=[tmp_path / "abl.json"])
+    md = out.read_text()
+    assert "## The paper's ablation rows: `abl.json`" in md and "run seeds 0, 1, 2" in md
+    # M's mean over 3 seeds is 12.00, sd 2.00: noKL's 7.00 is below it by more than 2 sd
+    assert "| noKL | without the KL term | 5.8 (98 %) | 15.0 | 5.00 | 7.00 |" in md
+    assert "(7.00 vs 12.00, M's mean over 3 seeds); beyond noise (|Δ| 5.00 ≥ 2 sd 4.00)" in md
+    (tmp_path / "other.json").write_text('{"candidates": []}')
+    with pytest.raises(ValueError, match="other.json: not an ablation table"):
+        write_doc([], tmp_path / "R2.md", ablation_files=[tmp_path / "other.json"])

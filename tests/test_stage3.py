@@ -668,3 +668,40 @@ def test_training_with_ema_publishes_and_resumes_the_average(box_world, tmp_path
     assert res_b.resumed_from == 1
     for k, v in res.model.state_dict().items():
         torch.testing.assert_close(res_b.model.state_dict()[k], v, rtol=1e-4, atol=1e-5)
+
+
+def test_score_every_trains_the_score_head_and_runs_its_pnp_on_every_kth_step_only(box_world, tmp_path, monkeypatch):
+    # stage3.score_every = 3: steps 0, 3, 6 run the score targets' PnP and move the score head; the steps
+    # between train the other heads alone and leave the score head's weights (and AdamW's state) untouched
+    import stage3_student.driver as D
+    from neurocs.train import collective as C
+    from stage3_student.data import BatchLoader
+    root, _, lab = box_world
+    sec = _cfg(tmp_path, "stage3.score_every=3").stage3
+    assert [D.score_step(sec, s) for s in range(7)] == [True, False, False, True, False, False, True]
+    assert not D.score_step(_cfg(tmp_path, "stage3.score_every=3", "stage3.score_head=false").stage3, 0)
+    with pytest.raises(ValueError, match="score_every"):
+        D.score_step(_cfg(tmp_path, "stage3.score_every=0").stage3, 0)
+    L = LabelSet.load(lab / "labels_train.h5")
+    imgs = ImageCache(root / "training" / "image_2", L.frame_id)
+    batch = next(iter(BatchLoader(imgs, L, CropParams.from_config(sec, True), 8, prefetch=0)))
+    calls = []
+    real = D.pnp_on_batch
+    monkeypatch.setattr(D, "pnp_on_batch", lambda *a, **k: calls.append(1) or real(*a, **k))
+    torch.manual_seed(0)
+    model = D.build_student(sec)
+    opt = D.make_optimizer(model, sec)
+    loss_fn = D.ShardLoss(model, sec, D.pnp_options(sec), 1)
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+    score_params = lambda: [p.detach().clone() for p in list(model.score_net.parameters()) + list(model.score_fc.parameters())]  # noqa: E731
+    stem = lambda: model.backbone.conv1.weight.detach().clone()                                                     # noqa: E731
+    for step in range(4):
+        before, stem0 = score_params(), stem()
+        vals = D.train_step(loss_fn, opt, batch, len(batch.mask), rng, gen, sec, C.Shard(), D.score_step(sec, step))
+        moved = [not torch.equal(a, b) for a, b in zip(before, score_params())]
+        assert not torch.equal(stem0, stem())                      # the backbone trains on every step
+        if D.score_step(sec, step):
+            assert all(moved) and vals[4] > 0
+        else:
+            assert not any(moved) and vals[4] == 0.0
+    assert len(calls) == 2                                          # steps 0 and 3

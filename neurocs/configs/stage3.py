@@ -31,6 +31,7 @@ class Stage3Config:
     w_unc: float = 0.1  # weight of the uncertainty likelihood loss
     score_head: bool = True  # train the IoU score head (PnP inside the training loop)
     w_score: float = 1.0  # weight of the IoU score L2
+    score_every: int = 1  # train the score head (and run its PnP for the IoU targets) on every this many-th step only; the other steps train mask / NOCS / uncertainty alone (1 = every step)
     size_noise: float = 0.05  # relative size perturbation (like a detector's) for the PnP in training
     nocs_loss: Literal["l2", "l1", "smooth_l1"] = "l2"  # NOCS regression loss (stage3_student/losses.py: L1 shrinks the NOCS map less toward the mean)
     bf16: bool | Literal["auto"] = False  # bf16 autocast: true, false, or auto = only where the device has native bf16 (AMX / AVX512-BF16, CUDA bf16; neurocs.utils.hw); 1.4-1.7x float32 training throughput on AMX (bench_stage3), ~4x slower where emulated

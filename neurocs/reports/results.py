@@ -1,12 +1,14 @@
 """``docs/RESULTS.md`` written from the runs' artifacts, so that no figure in it is typed by hand.
 
-``neurocs-pipeline results RUN_DIR ... [--bench FILE ...] --out docs/RESULTS.md`` reads each run's
+``neurocs-pipeline results RUN_DIR ... [--bench FILE ...] [--ablation FILE ...] --out docs/RESULTS.md`` reads each run's
 ``summary.json`` (written by ``neurocs-pipeline run``) and groups the runs by world (the synthetic world's
 seed, or the dataset root of real KITTI). Per world it writes every variant of stage 4 with its AP40 3D
 Moderate per seed (``run.seed``), the mean +- sample sd over the seeds, the ratio of the mean to the base
 detector of that world, and its counts (PnP box / detector box, the first seed's), plus the student's NOCS
-error and the labels' beside it. ``--bench`` adds the JSON of ``bench/bench_detector_budget.py``: the
-simulated detector's error budget beside the published figures. Each table names the files it came from.
+error and the labels' beside it. ``--bench`` adds the JSON of ``bench/bench_detector_budget.py`` (the
+simulated detector's error budget beside the published figures) or of ``bench/bench_student.py`` (the
+student's levers); ``--ablation`` the rows of a ``neurocs-pipeline ablate`` JSON with their verdicts. Each
+table names the files it came from.
 """
 from __future__ import annotations
 
@@ -197,7 +199,20 @@ def replace_block(text: str, block: str, path) -> str:
     return text[:a] + block + text[b:]
 
 
-def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = ()) -> str:
+def ablation_section(results: dict, path: str) -> list[str]:
+    """The rows of one ``neurocs-pipeline ablate`` JSON (its own table and verdicts, :mod:`neurocs.run.ablate`)."""
+    from neurocs.run.ablate import format_markdown
+    seeds = sorted({int(r["seed"]) for r in results.values() if r.get("seed") is not None})
+    return [f"From `{path}` (`neurocs-pipeline ablate`): {len(results)} rows, every row one run of the whole "
+            f"pipeline (stages whose config did not change reused from the cache) on the same world and val split; "
+            f"run seeds {', '.join(map(str, seeds)) or '–'}. Labels: train split, median NOCS error × size against "
+            "the exact NOCS (share of GT-mask pixels labelled); student: val, median against the exact NOCS. The "
+            "verdict column reads the paper's 50/50 `pnp_fusion`, as the paper's ablation does.", "",
+            format_markdown(results)]
+
+
+def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = (),
+                     ablations: list[tuple[str, dict]] = ()) -> str:
     lines = ["# Results", "", "Written by `neurocs-pipeline results` from the runs' `summary.json` and the benches' "
              "JSON named beside each table: regenerate it, never edit a figure by hand.", ""]
     groups: dict[str, list[dict]] = {}
@@ -211,6 +226,8 @@ def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = ()) -> 
                 + student_bench_table(b, path) + [""]
         else:
             lines += ["## The simulated base detector's error budget", ""] + budget_tables(b, path) + [""]
+    for path, a in ablations:
+        lines += [f"## The paper's ablation rows: `{Path(path).name}`", ""] + ablation_section(a, path) + [""]
     return "\n".join(lines)
 
 
@@ -236,13 +253,19 @@ def student_bench_table(bench: dict, path: str) -> list[str]:
     return lines
 
 
-def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = None) -> Path:
+def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = None, ablation_files=()) -> Path:
     """Write the results document; with ``readme`` also its headline block (README_BEGIN .. README_END)."""
+    from neurocs.run.ablate import written_by_ablate
     from neurocs.utils.atomic import atomic_write_text
     benches = [(str(p), json.loads(Path(p).expanduser().read_text())) for p in bench_files]
+    ablations = []
+    for p in ablation_files:
+        if not written_by_ablate(Path(p).expanduser()):
+            raise ValueError(f"{p}: not an ablation table of `neurocs-pipeline ablate` (its .json)")
+        ablations.append((str(p), json.loads(Path(p).expanduser().read_text())))
     runs = load_runs(run_dirs)
     out = Path(out).expanduser()
-    atomic_write_text(out, results_markdown(runs, benches) + "\n")
+    atomic_write_text(out, results_markdown(runs, benches, ablations) + "\n")
     if readme is not None:
         readme = Path(readme).expanduser()
         atomic_write_text(readme, replace_block(readme.read_text(), headline_block(runs), readme))

@@ -232,14 +232,20 @@ def config(obj: _Ctx, docs, overrides):
 @main.command("results")
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--bench", "bench_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
-              help="a bench JSON to add (bench/bench_detector_budget.py)")
+              help="a bench JSON to add (bench/bench_detector_budget.py, bench/bench_student.py)")
+@click.option("--ablation", "ablation_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="an ablation JSON of `neurocs-pipeline ablate` to add (its --out with .json)")
 @click.option("--out", "out_file", default="docs/RESULTS.md", show_default=True, type=click.Path(dir_okay=False))
 @click.option("--readme", "readme", type=click.Path(exists=True, dir_okay=False),
               help="also rewrite this README's headline block (between its results:headline markers)")
-def results_cmd(run_dirs, bench_files, out_file, readme):
-    """Write the results document (docs/RESULTS.md) from runs' summary.json (runs/<name>/) and bench JSON."""
+def results_cmd(run_dirs, bench_files, ablation_files, out_file, readme):
+    """Write the results document (docs/RESULTS.md) from runs' summary.json (runs/<name>/), bench and ablation JSON."""
     from neurocs.reports.results import write_results
-    click.echo(f"wrote {write_results(run_dirs, Path(out_file), bench_files, Path(readme) if readme else None)}")
+    try:
+        out = write_results(run_dirs, Path(out_file), bench_files, Path(readme) if readme else None, ablation_files)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"wrote {out}")
 
 
 @main.command("eval")
