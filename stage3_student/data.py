@@ -203,14 +203,17 @@ class CropParams:
     flip_aug: bool = False
     photometric_aug: bool = False
     box_context: bool = False
+    amodal: bool = False          # stage3.mask_target = amodal (see make_sample)
 
     @staticmethod
     def from_config(sec, augment: bool) -> "CropParams":
+        if sec.mask_target not in ("visible", "amodal"):
+            raise ValueError(f"stage3.mask_target = {sec.mask_target!r}: must be 'visible' or 'amodal'")
         return CropParams(crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                           jitter_pos=sec.jitter_pos if augment else 0.0,
                           jitter_scale=sec.jitter_scale if augment else 0.0,
                           flip_aug=sec.flip_aug and augment, photometric_aug=sec.photometric_aug and augment,
-                          box_context=sec.box_context)
+                          box_context=sec.box_context, amodal=sec.mask_target == "amodal")
 
 
 def _photometric(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -244,9 +247,15 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
     crop, win = crop_image(image, bbox, S, params.enlarge, params.mask_context)
     ctx = box_context(win, bbox, labels.other_boxes(i), S) if params.box_context else None
     m = labels.mask[i].astype(np.float32)
-    # NOCS is supervised where the GT mask and the label both exist (sparse for Lidar/completion labels):
+    if params.amodal:
+        # the amodal target: the mask is the visible mask united with where the label exists (a NeRF label's
+        # rendered silhouette, which fills what occluders hide), and NOCS is supervised wherever the label is
+        lab = m if labels.labelled is None else labels.labelled[i].astype(np.float32)
+        m = np.maximum(m, lab)
+    else:
+        # NOCS is supervised where the GT mask and the label both exist (sparse for Lidar/completion labels)
+        lab = m if labels.labelled is None else m * labels.labelled[i]
     # a label-weighted average, valid where that weight survives the resampling (> 0.25 keeps single pixels)
-    lab = m if labels.labelled is None else m * labels.labelled[i]
     stack = np.concatenate([labels.nocs[i].astype(np.float32) * lab[..., None], lab[..., None]], -1)
     rs = resample_map(stack, labels.window[i], win, (S, S))
     mask = resample_map(m, labels.window[i], win, (S, S))

@@ -147,12 +147,16 @@ def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: to
 
 FEW_POINTS_MIN = 8   # stage 4's MIN_POINTS: fewer foreground pixels in a crop and its PnP is not attempted
 
-def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool = False) -> tuple[LabelSet, ImageCache]:
+def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool = False,
+                    amodal: bool = False) -> tuple[LabelSet, ImageCache]:
     """A LabelSet of the split's instances with the *exact* NOCS / visible mask of the synthetic world,
     sampled (nearest) at the crop pixel centres of ``crop_window(bbox, enlarge)`` at ``size`` — the windows
-    evaluation crops use, so no resampling error enters the reference."""
+    evaluation crops use, so no resampling error enters the reference. ``amodal`` (a student of
+    ``mask_target: amodal``): the mask is the exact amodal (unoccluded) mask and ``labelled`` the visible
+    one, so the mask is judged against the amodal silhouette and the NOCS still on the visible pixels, the
+    only ones whose exact NOCS is the instance's own."""
     from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
-    fids, rows, wins, boxes, bboxes, P2s, nocs, masks = [], [], [], [], [], [], [], []
+    fids, rows, wins, boxes, bboxes, P2s, nocs, masks, visible = [], [], [], [], [], [], [], [], []
     imgs: dict[str, np.ndarray] = {}
     for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
         fr = ds.frame(fid)
@@ -172,11 +176,18 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
             bboxes.append(L.bbox[r])
             P2s.append(fr.calib.P2)
             nocs.append(crop_resize(fr.exact.nocs.astype(np.float32), win, (size, size), nearest=True).astype(np.float16))
-            masks.append(crop_resize((fr.exact.instance == r + 1).astype(np.uint8), win, (size, size), nearest=True))
+            vis = crop_resize((fr.exact.instance == r + 1).astype(np.uint8), win, (size, size), nearest=True)
+            if amodal:
+                masks.append(np.maximum(vis, crop_resize(fr.exact.amodal[r].astype(np.uint8), win, (size, size),
+                                                         nearest=True)))
+                visible.append(vis.astype(bool))
+            else:
+                masks.append(vis)
     if not fids:
         raise ValueError(f"{ds.root}: split {ds.split} has no instances for the exact evaluation")
     ls = LabelSet(path=ds.root / "exact", frame_id=np.array(fids), row=np.array(rows), window=np.array(wins),
-                  box=np.array(boxes), bbox=np.array(bboxes), P2=np.array(P2s), nocs=np.stack(nocs), mask=np.stack(masks))
+                  box=np.array(boxes), bbox=np.array(bboxes), P2=np.array(P2s), nocs=np.stack(nocs), mask=np.stack(masks),
+                  labelled=np.stack(visible) if amodal else None)
     return ls, ImageCache.from_arrays(ds.train_dir / ds.cfg.image_dir, imgs)
 
 
@@ -415,7 +426,8 @@ def run(ctx: StageContext) -> dict:
     if ctx.data.synthetic and ctx.shard.is_main:
         ds_val = KittiDataset(ctx.data.root, cfg.dataset.val_split, cfg.dataset, load_lidar=False, load_depth=False,
                               synthetic=True)
-        val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress)
+        val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress,
+                                            amodal=sec.mask_target == "amodal")
     shard = ctx.shard
     board = open_board(ctx.work_dir, enabled=shard.is_main)     # TensorBoard beside metrics.jsonl
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,

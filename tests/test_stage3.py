@@ -156,6 +156,46 @@ def test_label_map_resampled_into_jittered_window_equals_exact_crop():
     assert len(meds) == 4
 
 
+def test_amodal_target_is_the_visible_mask_plus_the_label_and_nocs_there_is_the_targets_own():
+    """stage3.mask_target = amodal: a car over a fifth hidden by a nearer one. Its label (rendered alone, as the NeRF
+    renders through its box) covers the hidden half; the visible target keeps the GT visible mask and the
+    label inside it, the amodal target takes the label's silhouette and the car's own NOCS behind the occluder."""
+    W, H = 320, 128
+    P2 = p2_for(W, H, 220.0)
+    far = BoxCar(np.array([1.5, 1.7, 4.2]), np.array([0.0, 1.65, 16.0]), 0.3, np.array([0.5, 0.5, 0.9]))
+    near = BoxCar(np.array([1.5, 1.7, 4.2]), np.array([-1.4, 1.65, 9.0]), 1.5, np.array([0.9, 0.4, 0.3]))
+    img, ids = _plain_render(P2, [far, near], W, H)
+    _, alone = _plain_render(P2, [far], W, H)
+    vv, uu = np.nonzero(alone == 1)
+    bbox = [uu.min(), vv.min(), uu.max() + 1.0, vv.max() + 1.0]
+    S, enl = 48, 1.1
+    win = np.array(crop_window(bbox, enl))
+    uv = crop_pixel_centres(win, (S, S))
+    own, own_ids, _ = render_uv(uv, P2, [far])                 # the label: the car alone, through its box
+    _, vis_ids, _ = render_uv(uv, P2, [far, near])
+    silhouette, visible = own_ids == 1, vis_ids == 1
+    hidden = silhouette & ~visible
+    assert hidden.sum() > 0.2 * silhouette.sum() and visible.sum() > 0.2 * silhouette.sum()
+    la = LabelSet(path=Path("mem"), frame_id=np.array(["000000"]), row=np.array([0]), window=win[None],
+                  box=np.concatenate([far.dims, far.loc, [far.ry]])[None], bbox=np.asarray(bbox, float)[None],
+                  P2=P2[None], nocs=np.where(silhouette[..., None], own, 0).astype(np.float16)[None],
+                  mask=visible.astype(np.uint8)[None], labelled=silhouette[None])
+    vis_s = make_sample(img, la, 0, CropParams(crop_size=S, enlarge=enl), None)
+    amo_s = make_sample(img, la, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)
+    np.testing.assert_array_equal(vis_s["mask"] > 0.5, visible)
+    np.testing.assert_array_equal(vis_s["nocs_valid"], visible)
+    np.testing.assert_array_equal(amo_s["mask"] > 0.5, silhouette)
+    np.testing.assert_array_equal(amo_s["nocs_valid"], silhouette)
+    assert np.abs(amo_s["nocs"][hidden] - own[hidden]).max() < 2e-3          # float16 storage
+    assert np.abs(amo_s["nocs"][visible] - vis_s["nocs"][visible]).max() == 0
+    # without a labelled map (the exact sets of a visible student) the amodal target is the mask itself
+    plain = dataclasses.replace(la, labelled=None)
+    np.testing.assert_array_equal(make_sample(img, plain, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)["mask"],
+                                  vis_s["mask"])
+    with pytest.raises(ValueError, match="mask_target"):
+        CropParams.from_config(dataclasses.replace(load_config(None).stage3, mask_target="full"), False)
+
+
 def test_mask_context_zeroes_outside_box():
     img = np.full((100, 200, 3), 200, np.uint8)
     m = Student(crop_size=32, enlarge=2.0, mask_context=True)
@@ -705,3 +745,26 @@ def test_score_every_trains_the_score_head_and_runs_its_pnp_on_every_kth_step_on
         else:
             assert not any(moved) and vals[4] == 0.0
     assert len(calls) == 2                                          # steps 0 and 3
+
+
+def test_exact_amodal_set_judges_the_mask_on_the_amodal_silhouette_and_nocs_on_the_visible_pixels(tiny_world):
+    # the exact reference of an amodal student: the same NOCS and windows as the visible one; its mask is
+    # the world's amodal mask (a superset of the visible one, larger where a car is occluded) and its
+    # labelled map the visible mask, so NOCS is still judged only where the exact NOCS is the car's own
+    from neurocs.data.dataset import KittiDataset
+    from stage3_student.driver import exact_label_set
+    ds = KittiDataset(tiny_world, "val", load_config(None).dataset, load_lidar=False, load_depth=False, synthetic=True)
+    vis, _ = exact_label_set(ds, 1.0, 32)
+    amo, images = exact_label_set(ds, 1.0, 32, amodal=True)
+    np.testing.assert_array_equal(vis.nocs, amo.nocs)
+    np.testing.assert_array_equal(vis.window, amo.window)
+    assert vis.labelled is None
+    np.testing.assert_array_equal(amo.labelled, vis.mask > 0)
+    assert np.all(amo.mask >= vis.mask)
+    grown = (amo.mask > vis.mask).sum((1, 2))
+    assert (grown > 0).sum() >= 2, grown                       # occluded cars gain their hidden part
+    params = CropParams(crop_size=32, amodal=True)
+    for i in np.flatnonzero(grown > 0)[:3]:
+        s = make_sample(images[amo.frame_id[i]], amo, int(i), params, None)
+        np.testing.assert_array_equal(s["nocs_valid"], vis.mask[i] > 0)
+        np.testing.assert_array_equal(s["mask"] > 0.5, amo.mask[i] > 0)
