@@ -73,25 +73,32 @@ def stage2_artifact(cfg) -> tuple[object, Path]:
 
 def flops_per_crop(sec) -> float:
     """FLOPs of one crop's forward + backward through the network (mask / NOCS / uncertainty maps and the
-    score head's convolutions), counted by torch on a batch of 4."""
+    score head's convolutions, the latter on every ``stage3.score_every``-th step: 1/k of them per crop),
+    counted by torch on a batch of 4."""
     from torch.utils.flop_counter import FlopCounterMode
     from stage3_student.driver import build_student
     m = build_student(sec).train()
     x = torch.rand(4, m.in_channels, sec.crop_size, sec.crop_size)
-    with FlopCounterMode(display=False) as fc:
-        p = m(x)
-        jac = torch.zeros(4, 4, sec.crop_size, sec.crop_size)
-        loss = p.fg_prob.mean() + p.nocs.mean() + p.log_sigma.mean()
-        if sec.score_head:
-            loss = loss + m.predict_iou(p, jac).mean()
-        loss.backward()
-    return fc.get_total_flops() / 4.0
+
+    def count(score: bool) -> float:
+        with FlopCounterMode(display=False) as fc:
+            p = m(x)
+            jac = torch.zeros(4, 4, sec.crop_size, sec.crop_size)
+            loss = p.fg_prob.mean() + p.nocs.mean() + p.log_sigma.mean()
+            if score:
+                loss = loss + m.predict_iou(p, jac).mean()
+            loss.backward()
+        return fc.get_total_flops() / 4.0
+    plain = count(False)
+    return plain + (count(True) - plain) / max(1, sec.score_every) if sec.score_head else plain
 
 
 def throughput(sec, labels, images, steps: int = 6, warmup: int = 2, seed: int = 0) -> float:
-    """Training crops/s of whole steps (forward, losses, score-head PnP, backward, optimizer step)."""
+    """Training crops/s of whole steps (forward, losses, score-head PnP, backward, optimizer step); the
+    timed steps are a whole number of ``stage3.score_every`` cycles, starting on a step with the score head."""
     from stage3_student.data import BatchLoader, CropParams
-    from stage3_student.driver import build_student, compute_losses, make_optimizer, pnp_options
+    from stage3_student.driver import build_student, compute_losses, make_optimizer, pnp_options, score_step
+    steps = -(-steps // max(1, sec.score_every)) * max(1, sec.score_every)
     torch.manual_seed(seed)
     m = build_student(sec).to(memory_format=torch.channels_last).train()
     opt = make_optimizer(m, sec)
@@ -103,7 +110,7 @@ def throughput(sec, labels, images, steps: int = 6, warmup: int = 2, seed: int =
     for k, b in enumerate(loader):
         if k == warmup:
             t0 = time.perf_counter()
-        terms, _ = compute_losses(m, b, sec, rng, gen, opts)
+        terms, _ = compute_losses(m, b, sec, rng, gen, opts, score_step(sec, k - warmup))
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         opt.step()

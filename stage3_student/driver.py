@@ -135,12 +135,12 @@ class ShardLoss(torch.nn.Module):
 
 
 def compute_losses(model: Student, batch, sec, rng: np.random.Generator, gen: torch.Generator,
-                   opts: PnPOptions) -> tuple[LossTerms, object]:
+                   opts: PnPOptions, with_score: bool = True) -> tuple[LossTerms, object]:
     """The loss terms of one whole batch in one process (:class:`ShardLoss` of a world of one) and the
-    prediction; the score targets' size noise is drawn from rng."""
+    prediction; the score targets' size noise is drawn from rng (``with_score``: as :func:`train_step`)."""
     normals = rng.standard_normal((len(batch.mask), 3)) if sec.score_head else None
     dens = torch.tensor(loss_denominators(batch), device=batch.crops.device)
-    return ShardLoss(model, sec, opts, 1).terms(batch, normals, gen, dens)
+    return ShardLoss(model, sec, opts, 1).terms(batch, normals, gen, dens, with_score)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
