@@ -85,3 +85,19 @@ def test_ablation_rows_are_tabled_from_the_ablate_json(tmp_path):
     (tmp_path / "other.json").write_text('{"candidates": []}')
     with pytest.raises(ValueError, match="other.json: not an ablation table"):
         write_doc([], tmp_path / "R2.md", ablation_files=[tmp_path / "other.json"])
+
+
+def test_candidate_run_is_tabled_beside_its_world_and_not_in_its_seed_statistics(tmp_path):
+    a = _summary(tmp_path / "a", 0, 0, 10.0, 20.0)
+    b = _summary(tmp_path / "b", 1, 0, 10.0, 24.0)
+    c = _summary(tmp_path / "c", 0, 0, 10.0, 30.0)
+    s = json.loads((c / "summary.json").read_text())
+    s["config"]["stage3"] = {"mask_target": "amodal"}
+    s["config"]["run"]["name"] = "c"
+    (c / "summary.json").write_text(json.dumps(s))
+    md = write_results([a, b], tmp_path / "R.md", candidate_dirs=[c]).read_text()
+    assert "| `pnp_fusion_ivw` | 20.00 / 24.00 | 22.00 ± 2.83 |" in md          # the world's seeds: a and b only
+    row = next(line for line in md.splitlines() if line.startswith(f"| `{c / 'summary.json'}`"))
+    # its setting against seed 0's run, ivw 30 against the seeds' 22.00 ± 2.83 and seed 0's own 20.00
+    assert "| `stage3.mask_target=amodal` | 0 |" in row and "| 30.00 vs 22.00 ± 2.83 [20.00] |" in row
+    assert row.endswith("| 10.0 (10.5) |")                                   # student cm (the seeds' mean)

@@ -1,14 +1,15 @@
 """``docs/RESULTS.md`` written from the runs' artifacts, so that no figure in it is typed by hand.
 
-``neurocs-pipeline results RUN_DIR ... [--bench FILE ...] [--ablation FILE ...] --out docs/RESULTS.md`` reads each run's
+``neurocs-pipeline results RUN_DIR ... [--bench FILE ...] [--ablation FILE ...] [--candidate RUN_DIR ...] --out docs/RESULTS.md`` reads each run's
 ``summary.json`` (written by ``neurocs-pipeline run``) and groups the runs by world (the synthetic world's
 seed, or the dataset root of real KITTI). Per world it writes every variant of stage 4 with its AP40 3D
 Moderate per seed (``run.seed``), the mean +- sample sd over the seeds, the ratio of the mean to the base
 detector of that world, and its counts (PnP box / detector box, the first seed's), plus the student's NOCS
 error and the labels' beside it. ``--bench`` adds the JSON of ``bench/bench_detector_budget.py`` (the
 simulated detector's error budget beside the published figures) or of ``bench/bench_student.py`` (the
-student's levers); ``--ablation`` the rows of a ``neurocs-pipeline ablate`` JSON with their verdicts. Each
-table names the files it came from.
+student's levers); ``--ablation`` the rows of a ``neurocs-pipeline ablate`` JSON with their verdicts;
+``--candidate RUN_DIR`` a run of a candidate setting beside the published runs of its world (never mixed
+into their seed statistics). Each table names the files it came from.
 """
 from __future__ import annotations
 
@@ -199,6 +200,64 @@ def replace_block(text: str, block: str, path) -> str:
     return text[:a] + block + text[b:]
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_difference(run: dict, ref: dict) -> list[str]:
+    """The ``key=value`` settings of ``run``'s config that differ from ``ref``'s (run name and seed aside)."""
+    a, b = _flat(run.get("config", {})), _flat(ref.get("config", {}))
+    skip = {"run.name", "run.seed"}
+    return [f"{k}={a.get(k)}" for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)]
+
+
+CANDIDATE_VARIANTS = ("pnp", "pnp_fusion", "pnp_fusion_ivw", "base_student_score")
+
+
+def candidate_table(cands: list[dict], runs: list[dict]) -> list[str]:
+    """Runs of a candidate setting beside the published runs of their world: each candidate's difference in
+    config from them, its AP40 3D Moderate per headline variant against the world's seed mean ± sd (and
+    the same seed's run), the PnP-box counts and the student's error."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(_world(r), []).append(r)
+    lines = ["Each row one run of a candidate setting (every stage after the changed one retrained, the rest "
+             "from the cache), beside the published runs of its world: their mean ± sd over seeds, and in "
+             "brackets the published run of the candidate's own seed.", "",
+             "| candidate run | world | setting (vs the published runs) | seed | "
+             + " | ".join(f"`{v}`" for v in CANDIDATE_VARIANTS)
+             + " | PnP box / detector box | student cm (published) |",
+             "|---|---|---|---|" + "---|" * len(CANDIDATE_VARIANTS) + "---|---|"]
+    for c in cands:
+        world = _world(c)
+        ref = groups.get(world, [])
+        seed = c.get("config", {}).get("run", {}).get("seed")
+        same = next((r for r in ref if r.get("config", {}).get("run", {}).get("seed") == seed), None)
+        diff = config_difference(c, same or ref[0]) if ref else ["(no published run of this world given)"]
+        split = _split(c)
+        v = (c.get("variants") or {}).get(split, {})
+        cells = []
+        for n in CANDIDATE_VARIANTS:
+            m, sd, k = _mean_sd(ref, n)
+            own = _ap(((same or {}).get("variants") or {}).get(_split(same), {}).get(n)) if same else None
+            ref_txt = "" if m is None else f" vs {m:.2f}" + (f" ± {sd:.2f}" if sd is not None else "") + \
+                (f" [{own:.2f}]" if own is not None else "")
+            cells.append(_fmt(_ap(v.get(n))) + ref_txt)
+        cnt = (v.get("pnp") or {}).get("counts") or {}
+        st = _student_cm(c)[0]
+        ref_st = [x for x in (_student_cm(r)[0] for r in ref) if x is not None]
+        st_txt = _fmt(st, 1) + (f" ({np.mean(ref_st):.1f})" if ref_st else "")
+        lines.append(f"| `{c['_path']}` | {world} | {' '.join(f'`{d}`' for d in diff) or '(none)'} | {seed} | "
+                     + " | ".join(cells) + f" | {cnt.get('pnp', '–')} / {cnt.get('detector', '–')} | {st_txt} |")
+    return lines
+
+
 def ablation_section(results: dict, path: str) -> list[str]:
     """The rows of one ``neurocs-pipeline ablate`` JSON (its own table and verdicts, :mod:`neurocs.run.ablate`)."""
     from neurocs.run.ablate import format_markdown
@@ -212,7 +271,7 @@ def ablation_section(results: dict, path: str) -> list[str]:
 
 
 def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = (),
-                     ablations: list[tuple[str, dict]] = ()) -> str:
+                     ablations: list[tuple[str, dict]] = (), candidates: list[dict] = ()) -> str:
     lines = ["# Results", "", "Written by `neurocs-pipeline results` from the runs' `summary.json` and the benches' "
              "JSON named beside each table: regenerate it, never edit a figure by hand.", ""]
     groups: dict[str, list[dict]] = {}
@@ -220,6 +279,8 @@ def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = (),
         groups.setdefault(_world(s), []).append(s)
     for world, rs in groups.items():
         lines += [f"## {world}", ""] + world_table(rs) + [""]
+    if candidates:
+        lines += ["## Candidate settings run through the whole pipeline", ""] + candidate_table(list(candidates), runs) + [""]
     for path, b in benches:
         if "candidates" in b:
             lines += [f"## The student's learning per CPU-second (levers): `{Path(path).name}`", ""] \
@@ -253,7 +314,8 @@ def student_bench_table(bench: dict, path: str) -> list[str]:
     return lines
 
 
-def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = None, ablation_files=()) -> Path:
+def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = None, ablation_files=(),
+                  candidate_dirs=()) -> Path:
     """Write the results document; with ``readme`` also its headline block (README_BEGIN .. README_END)."""
     from neurocs.run.ablate import written_by_ablate
     from neurocs.utils.atomic import atomic_write_text
@@ -265,7 +327,7 @@ def write_results(run_dirs, out: Path, bench_files=(), readme: Path | None = Non
         ablations.append((str(p), json.loads(Path(p).expanduser().read_text())))
     runs = load_runs(run_dirs)
     out = Path(out).expanduser()
-    atomic_write_text(out, results_markdown(runs, benches, ablations) + "\n")
+    atomic_write_text(out, results_markdown(runs, benches, ablations, load_runs(candidate_dirs)) + "\n")
     if readme is not None:
         readme = Path(readme).expanduser()
         atomic_write_text(readme, replace_block(readme.read_text(), headline_block(runs), readme))

@@ -235,15 +235,18 @@ def config(obj: _Ctx, docs, overrides):
               help="a bench JSON to add (bench/bench_detector_budget.py, bench/bench_student.py)")
 @click.option("--ablation", "ablation_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="an ablation JSON of `neurocs-pipeline ablate` to add (its --out with .json)")
+@click.option("--candidate", "candidate_dirs", multiple=True, type=click.Path(exists=True, file_okay=False),
+              help="a run of a candidate setting, tabled beside the published runs of its world (not in their statistics)")
 @click.option("--out", "out_file", default="docs/RESULTS.md", show_default=True, type=click.Path(dir_okay=False))
 @click.option("--readme", "readme", type=click.Path(exists=True, dir_okay=False),
               help="also rewrite this README's headline block (between its results:headline markers)")
-def results_cmd(run_dirs, bench_files, ablation_files, out_file, readme):
+def results_cmd(run_dirs, bench_files, ablation_files, candidate_dirs, out_file, readme):
     """Write the results document (docs/RESULTS.md) from runs' summary.json (runs/<name>/), bench and ablation JSON."""
     from neurocs.reports.results import write_results
     try:
-        out = write_results(run_dirs, Path(out_file), bench_files, Path(readme) if readme else None, ablation_files)
-    except ValueError as e:
+        out = write_results(run_dirs, Path(out_file), bench_files, Path(readme) if readme else None, ablation_files,
+                            candidate_dirs)
+    except (ValueError, FileNotFoundError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"wrote {out}")
 
