@@ -92,8 +92,8 @@ def test_candidate_run_is_tabled_beside_its_world_and_not_in_its_seed_statistics
     b = _summary(tmp_path / "b", 1, 0, 10.0, 24.0)
     c = _summary(tmp_path / "c", 0, 0, 10.0, 30.0)
     s = json.loads((c / "summary.json").read_text())
-    s["config"]["stage3"] = {"mask_target": "amodal"}
-    s["config"]["run"]["name"] = "c"
+    s["config"]["stage3"] = {"mask_target": "amodal", "score_every": 1}   # a field the older runs lack, at its default
+    s["config"]["run"].update(name="c", progress=True)
     (c / "summary.json").write_text(json.dumps(s))
     md = write_results([a, b], tmp_path / "R.md", candidate_dirs=[c]).read_text()
     assert "| `pnp_fusion_ivw` | 20.00 / 24.00 | 22.00 ± 2.83 |" in md          # the world's seeds: a and b only

@@ -211,10 +211,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def config_difference(run: dict, ref: dict) -> list[str]:
-    """The ``key=value`` settings of ``run``'s config that differ from ``ref``'s (run name and seed aside)."""
+    """The ``key=value`` settings of ``run``'s config that differ from ``ref``'s (run name, seed and the
+    progress display aside). A field one of the two summaries lacks (added to the code after that run) is
+    taken at its built-in default, which is what that run used."""
+    from neurocs.run.config import PipelineConfig, to_plain
+    default = _flat(to_plain(PipelineConfig()))
     a, b = _flat(run.get("config", {})), _flat(ref.get("config", {}))
-    skip = {"run.name", "run.seed"}
-    return [f"{k}={a.get(k)}" for k in sorted(set(a) | set(b)) if k not in skip and a.get(k) != b.get(k)]
+    skip = {"run.name", "run.seed", "run.progress"}
+    get = lambda d, k: d.get(k, default.get(k))  # noqa: E731
+    return [f"{k}={get(a, k)}" for k in sorted(set(a) | set(b)) if k not in skip and get(a, k) != get(b, k)]
 
 
 CANDIDATE_VARIANTS = ("pnp", "pnp_fusion", "pnp_fusion_ivw", "base_student_score")
