@@ -38,6 +38,7 @@ stage3:
   backbone_stages: 3
   decoder_channels: 32
   crop_size: 64
+  enlarge: 2.0
   epochs: 64                # ~2,900 steps on the 85 % of the train frames not held out (the default: 50 epochs, ~750)
   lr: 0.004
   nocs_loss: l1

@@ -122,3 +122,19 @@ def test_run_ablation_reports_after_every_row_and_runs_the_seed_replicates(tmp_p
     assert res["M@seed5"]["overrides"] == ["run.seed=5"] and "replicate_of" not in res["M"]
     assert res["M@seed3"]["labels_cm"] == 8.0 and res["M"]["student_cm"] == 20.0
     assert res["noKL"]["stage4_key"] == "k4_2"
+
+
+def test_scope_row_compares_the_other_scope_with_the_configured_one():
+    # a config that crops tightly (the paper's, enlarge 1) is ablated with the wider crop, one that crops
+    # wider (the synthetic default) with the paper's tight crop, whose claim is then "at least as good as"
+    from neurocs.run.config import load_config
+    scene = next(r for r in A.ROWS if r.name == "scene")
+    tight_cfg, wide_cfg = load_config(None, ["stage3.enlarge=1.0"]), load_config(None, ["stage3.enlarge=2.0"])
+    assert A.resolve_row(scene, tight_cfg) is scene and scene.overrides == ("stage3.enlarge=2.0",)
+    r = A.resolve_row(scene, wide_cfg)
+    assert r.overrides == ("stage3.enlarge=1.0",) and r.claim == "at least as good as"
+    assert A.resolve_row(A.ROWS[1], wide_cfg) is A.ROWS[1]
+    row = lambda pf, **kw: {"title": "t", "pnp": 1.0, "pnp_fusion": pf, "base": 5.0, "oracle_pnp_fusion": 30.0, **kw}  # noqa: E731
+    v = A.verdicts({"M": row(20.0), "scene": row(15.0, claim=r.claim)})
+    assert v["scene"] == "paper: at least as good as M → does NOT hold (15.00 vs 20.00, M)"
+    assert "worse than M → holds" in A.verdicts({"M": row(20.0), "scene": row(15.0, claim=scene.claim)})["scene"]

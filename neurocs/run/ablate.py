@@ -47,6 +47,20 @@ ROWS: tuple[AblationRow, ...] = (
 )
 
 
+# the visual-scope row where the configured crop is already wider than the paper's (the synthetic default's
+# stage3.enlarge = 2): the paper's tight crop, whose claim is then that it is at least as good as M
+SCOPE_TIGHT = AblationRow("scene", "the paper's tight crop (enlarge 1.0; the config's crop is wider)",
+                          ("stage3.enlarge=1.0",), compare_to="M", claim="at least as good as")
+
+
+def resolve_row(row: AblationRow, base_cfg: PipelineConfig) -> AblationRow:
+    """The row as run on ``base_cfg``: the visual-scope row compares the other scope with the configured
+    one (a wider crop where the config crops tightly, the paper's tight crop where it crops wider)."""
+    if row.name == "scene" and base_cfg.stage3.enlarge != 1.0:
+        return SCOPE_TIGHT
+    return row
+
+
 def _ap(eval_json: dict, split: str, variant: str) -> float | None:
     try:
         return float(eval_json[split][variant]["AP40"]["3d"]["moderate"])
@@ -102,7 +116,8 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
     if unknown:
         raise ValueError(f"unknown ablation rows {sorted(unknown)} (rows: {[r.name for r in ROWS]})")
     ref = next(r for r in ROWS if r.name == "M")
-    jobs = [(row.name, row, ()) for row in chosen]
+    base_cfg = load_config(config_path, list(base_overrides))
+    jobs = [(row.name, resolve_row(row, base_cfg), ()) for row in chosen]
     jobs += [(_replicate_name(int(sd)), ref, (f"run.seed={int(sd)}",)) for sd in ref_seeds]
     out: dict = {}
     for k, (name, row, extra) in enumerate(jobs, 1):
@@ -115,7 +130,7 @@ def run_ablation(config_path: str | None, base_overrides: list[str], rows: list[
         split = cfg.stage4.splits[0]
         out[name] = {
             "title": row.title if not extra else f"{row.title}, run.seed={cfg.run.seed}",
-            "overrides": list(row.overrides + extra), "seed": cfg.run.seed,
+            "overrides": list(row.overrides + extra), "seed": cfg.run.seed, "claim": row.claim,
             "pnp": _ap(ev, split, row.variant), "pnp_fusion": _ap(ev, split, row.variant + "_fusion"),
             "base": _ap(ev, split, "base"), "oracle_pnp_fusion": _ap(ev, split, "oracle_pnp_fusion"),
             "hybrid_iou": _ap(ev, split, "hybrid_iou"), "pnp_counts": _counts(ev, split, row.variant),
@@ -157,6 +172,8 @@ def verdicts(results: dict) -> dict[str, str]:
             out[name] = f"seed replicate of {res['replicate_of']}"
             continue
         row = by[name]
+        if res.get("claim") and res["claim"] != row.claim:        # a row resolved against its config (resolve_row)
+            row = SCOPE_TIGHT if name == SCOPE_TIGHT.name else row
         ref = results.get(row.compare_to)
         if not row.compare_to or ref is None or res["pnp_fusion"] is None or ref["pnp_fusion"] is None:
             out[name] = "reference row" if not row.compare_to else "n/a (reference row not run)"
