@@ -79,6 +79,7 @@ def test_ablation_rows_are_tabled_from_the_ablate_json(tmp_path):
     out = write_doc([], tmp_path / "R.md", ablation_files=[tmp_path / "abl.json"])
     md = out.read_text()
     assert "## The paper's ablation rows: `abl.json`" in md and "run seeds 0, 1, 2" in md
+    assert "Row M's run is not recorded in the file." in md
     # M's mean over 3 seeds is 12.00, sd 2.00: noKL's 7.00 is below it by more than 2 sd
     assert "| noKL | without the KL term | 5.8 (98 %) | 15.0 | 5.00 | 7.00 |" in md
     assert "(7.00 vs 12.00, M's mean over 3 seeds); beyond noise (|Δ| 5.00 ≥ 2 sd 4.00)" in md
@@ -101,3 +102,24 @@ def test_candidate_run_is_tabled_beside_its_world_and_not_in_its_seed_statistics
     # its setting against seed 0's run, ivw 30 against the seeds' 22.00 ± 2.83 and seed 0's own 20.00
     assert "| `stage3.mask_target=amodal` | 0 |" in row and "| 30.00 vs 22.00 ± 2.83 [20.00] |" in row
     assert row.endswith("| 10.0 (10.5) |")                                   # student cm (the seeds' mean)
+
+
+def test_ablation_row_m_is_named_by_its_stage4_key(tmp_path):
+    from neurocs.reports.results import ablation_base
+    a = _summary(tmp_path / "a", 0, 0, 10.0, 20.0)
+    c = _summary(tmp_path / "c", 0, 0, 10.0, 30.0)
+    for p, key, extra in ((a, "k_pub", {}), (c, "k_cand", {"stage3": {"enlarge": 1.0}})):
+        s = json.loads((p / "summary.json").read_text())
+        s["stages"] = {"stage4_localize": {"key": key}}
+        s["config"].update(extra)
+        (p / "summary.json").write_text(json.dumps(s))
+    runs, cands = load_runs([a]), load_runs([c])
+    s = json.loads((a / "summary.json").read_text())
+    s["config"]["stage3"] = {"enlarge": 2.0}
+    (a / "summary.json").write_text(json.dumps(s))
+    runs = load_runs([a])
+    assert ablation_base({"M": {"stage4_key": "k_pub"}}, runs, cands) == f"Row M is the published run `{a / 'summary.json'}`."
+    txt = ablation_base({"M": {"stage4_key": "k_cand"}}, runs, cands)
+    assert txt.startswith(f"Row M is the candidate run `{c / 'summary.json'}`, **not** the published setting")
+    assert "`stage3.enlarge=1.0`" in txt
+    assert "none of the runs" in ablation_base({"M": {"stage4_key": "zzz"}}, runs, cands)

@@ -263,13 +263,35 @@ def candidate_table(cands: list[dict], runs: list[dict]) -> list[str]:
     return lines
 
 
-def ablation_section(results: dict, path: str) -> list[str]:
+def _stage4_key(s: dict) -> str | None:
+    return ((s.get("stages") or {}).get("stage4_localize") or {}).get("key")
+
+
+def ablation_base(results: dict, runs: list[dict], candidates: list[dict]) -> str:
+    """Which run row M of an ablation is (by its stage-4 key): a published run, a candidate run, or neither."""
+    key = (results.get("M") or {}).get("stage4_key")
+    if not key:
+        return "Row M's run is not recorded in the file."
+    for r in runs:
+        if _stage4_key(r) == key:
+            return f"Row M is the published run `{r['_path']}`."
+    for c in candidates:
+        if _stage4_key(c) == key:
+            world = [r for r in runs if _world(r) == _world(c)]
+            diff = config_difference(c, world[0]) if world else []
+            return (f"Row M is the candidate run `{c['_path']}`, **not** the published setting: it differs from the "
+                    f"published runs by {' '.join(f'`{d}`' for d in diff) or '(nothing)'}; its rows are measured on that setting.")
+    return f"Row M (stage-4 key {key}) is none of the runs tabled here."
+
+
+def ablation_section(results: dict, path: str, runs: list[dict] = (), candidates: list[dict] = ()) -> list[str]:
     """The rows of one ``neurocs-pipeline ablate`` JSON (its own table and verdicts, :mod:`neurocs.run.ablate`)."""
     from neurocs.run.ablate import format_markdown
     seeds = sorted({int(r["seed"]) for r in results.values() if r.get("seed") is not None})
     return [f"From `{path}` (`neurocs-pipeline ablate`): {len(results)} rows, every row one run of the whole "
             f"pipeline (stages whose config did not change reused from the cache) on the same world and val split; "
-            f"run seeds {', '.join(map(str, seeds)) or '–'}. Labels: train split, median NOCS error × size against "
+            f"run seeds {', '.join(map(str, seeds)) or '–'}. {ablation_base(results, list(runs), list(candidates))} "
+            "Labels: train split, median NOCS error × size against "
             "the exact NOCS (share of GT-mask pixels labelled); student: val, median against the exact NOCS. The "
             "verdict column reads the paper's 50/50 `pnp_fusion`, as the paper's ablation does.", "",
             format_markdown(results)]
@@ -293,7 +315,7 @@ def results_markdown(runs: list[dict], benches: list[tuple[str, dict]] = (),
         else:
             lines += ["## The simulated base detector's error budget", ""] + budget_tables(b, path) + [""]
     for path, a in ablations:
-        lines += [f"## The paper's ablation rows: `{Path(path).name}`", ""] + ablation_section(a, path) + [""]
+        lines += [f"## The paper's ablation rows: `{Path(path).name}`", ""] + ablation_section(a, path, runs, candidates) + [""]
     return "\n".join(lines)
 
 
