@@ -7,7 +7,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("neurocs", "stage1_shape", "stage2_labels", "stage3_student", "stage4_localize")
-TOP = {"neurocs.run.cli", "neurocs.run.distributed", "neurocs.run.ablate", "neurocs.reports.report"}     # entry points, experiments
+TOP = {"neurocs.run.cli", "neurocs.run.distributed", "neurocs.run.ablate", "neurocs.reports.report",
+       "neurocs.reports.results"}     # entry points, experiments, the documents written from them
 # what a stage may import of an earlier stage: the model definition it loads (and its renderer)
 # the core's subpackages, bottom (1) to top (docs/DESIGN.md §3); the root package (__version__) is below all
 LAYERS = {"neurocs": 0, "utils": 1, "geometry": 2, "configs": 2, "data": 3, "viz": 3, "charts": 3, "evaluation": 4,
