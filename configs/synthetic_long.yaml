@@ -1,9 +1,10 @@
 # A longer synthetic run (issue 14's "longer configuration"): 3x the world, 4x the student's steps (64 epochs on
 # 3x the cars), L1 NOCS loss, bf16 only where the CPU has native bf16 (stage3.bf16: auto).
-# Measured (seed 0, 2-core Sapphire-Rapids-class Xeon with AMX, float32 matmul 272 GFLOP/s): ~43 min
-# (world ~3.5 min, stage 1 670 s, stage 2 297 s, stage 3 1,321 s, stage 4 44 s), peak RSS 2.16 GB; about
-# 1.25x the stage-3 time on a CPU without native bf16. AP40 3D Moderate: base 15.66, pnp 15.24 (0.97x),
-# pnp_fusion 25.64 (1.64x), pnp_fusion_ivw 31.00 (1.98x), oracle 39.13; student 9.4 cm (README).
+# Measured (seed 0, the default's student with its crop twice the box; 2-core Sapphire-Rapids-class Xeon with
+# AMX, float32 matmul 270 GFLOP/s, bf16 auto): 42 min wall, peak RSS 2.56 GB (stage 1 1,155 s of it shared with
+# a CI run and paused ~5 min, not a timing claim; stage 2 76 s, stage 3 955 s, stage 4 44 s, alone). AP40 3D
+# Moderate on its val split (docs/RESULTS.md): base 12.38, pnp 25.32 (2.05x), pnp_fusion 38.51 (3.11x),
+# pnp_fusion_ivw 37.94 (3.06x), oracle 49.60; student 11.4 cm against the exact NOCS (labels 5.4).
 #   neurocs-pipeline --config configs/synthetic_long.yaml run --stages all
 # Relative paths resolve against this folder.
 run:

@@ -177,7 +177,7 @@ def headline_block(runs: list[dict]) -> str:
     for s in runs:
         groups.setdefault(_world(s), []).append(s)
     worlds = list(groups)
-    lines = [README_BEGIN, "", "| variant | " + " | ".join(f"{w} ({len(groups[w])} seeds)" for w in worlds) + " |",
+    lines = [README_BEGIN, "", "| variant | " + " | ".join(f"{w} ({len(groups[w])} seed{'s' if len(groups[w]) != 1 else ''})" for w in worlds) + " |",
              "|---|" + "---|" * len(worlds)]
     for n, title in HEADLINE_TITLES.items():
         cells = []
