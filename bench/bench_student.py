@@ -90,7 +90,7 @@ def flops_per_crop(sec) -> float:
             loss.backward()
         return fc.get_total_flops() / 4.0
     plain = count(False)
-    return plain + (count(True) - plain) / max(1, sec.score_every) if sec.score_head else plain
+    return plain + (count(True) - plain) / sec.score_every if sec.score_head else plain
 
 
 def throughput(sec, labels, images, steps: int = 6, warmup: int = 2, seed: int = 0) -> float:
@@ -98,7 +98,7 @@ def throughput(sec, labels, images, steps: int = 6, warmup: int = 2, seed: int =
     timed steps are a whole number of ``stage3.score_every`` cycles, starting on a step with the score head."""
     from stage3_student.data import BatchLoader, CropParams
     from stage3_student.driver import build_student, compute_losses, make_optimizer, pnp_options, score_step
-    steps = -(-steps // max(1, sec.score_every)) * max(1, sec.score_every)
+    steps = -(-steps // sec.score_every) * sec.score_every
     torch.manual_seed(seed)
     m = build_student(sec).to(memory_format=torch.channels_last).train()
     opt = make_optimizer(m, sec)

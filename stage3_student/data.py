@@ -207,8 +207,6 @@ class CropParams:
 
     @staticmethod
     def from_config(sec, augment: bool) -> "CropParams":
-        if sec.mask_target not in ("visible", "amodal"):
-            raise ValueError(f"stage3.mask_target = {sec.mask_target!r}: must be 'visible' or 'amodal'")
         return CropParams(crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                           jitter_pos=sec.jitter_pos if augment else 0.0,
                           jitter_scale=sec.jitter_scale if augment else 0.0,

@@ -270,7 +270,6 @@ def train_student(sec, labels: LabelSet, images: ImageCache, work_dir: Path, *, 
     validates and writes checkpoint and metrics; all ranks resume from them."""
     from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
     shard = shard if shard.group else C.Shard()
-    score_step(sec, 0)                                            # a bad score_every fails before any work
     tr = TrainingRun(work_dir, shard, step_key="epoch", on_progress=on_progress, writers=writers)
     torch.manual_seed(seeds.stage3_init_seed(seed))
     model = build_student(sec, device).to(device).to(memory_format=torch.channels_last)
@@ -379,9 +378,7 @@ def ema_source(loss_fn) -> Student:
 def score_step(sec, step: int) -> bool:
     """Whether global step ``step`` trains the score head: every ``sec.score_every``-th step (0, k, 2k, …)
     when it is on. The same on every rank (a function of the step alone), so DDP's ranks agree on which
-    parameters take part."""
-    if sec.score_every < 1:
-        raise ValueError(f"stage3.score_every = {sec.score_every}: must be at least 1")
+    parameters take part (``stage3.score_every`` >= 1: the config's range check)."""
     return bool(sec.score_head) and step % sec.score_every == 0
 
 

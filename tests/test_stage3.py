@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from box_world import BoxCar, p2_for, render_uv, write_label_h5, write_world
 from neurocs import geometry as geo
-from neurocs.run.config import load_config
+from neurocs.run.config import ConfigError, load_config
 from neurocs.data.dataset import crop_pixel_centres, crop_window
 from neurocs.run.pipeline import DataSource, StageContext
 from neurocs.geometry.pnp import jacobian_wrt_t, solve_pnp_4dof
@@ -192,8 +192,9 @@ def test_amodal_target_is_the_visible_mask_plus_the_label_and_nocs_there_is_the_
     plain = dataclasses.replace(la, labelled=None)
     np.testing.assert_array_equal(make_sample(img, plain, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)["mask"],
                                   vis_s["mask"])
-    with pytest.raises(ValueError, match="mask_target"):
-        CropParams.from_config(dataclasses.replace(load_config(None).stage3, mask_target="full"), False)
+    assert CropParams.from_config(load_config(None, ["stage3.mask_target=amodal"]).stage3, False).amodal
+    with pytest.raises(ConfigError, match="stage3.mask_target: 'full' is not one of"):
+        load_config(None, ["stage3.mask_target=full"])
 
 
 def test_mask_context_zeroes_outside_box():
@@ -720,8 +721,8 @@ def test_score_every_trains_the_score_head_and_runs_its_pnp_on_every_kth_step_on
     sec = _cfg(tmp_path, "stage3.score_every=3").stage3
     assert [D.score_step(sec, s) for s in range(7)] == [True, False, False, True, False, False, True]
     assert not D.score_step(_cfg(tmp_path, "stage3.score_every=3", "stage3.score_head=false").stage3, 0)
-    with pytest.raises(ValueError, match="score_every"):
-        D.score_step(_cfg(tmp_path, "stage3.score_every=0").stage3, 0)
+    with pytest.raises(ConfigError, match="stage3.score_every = 0: must be >= 1"):
+        _cfg(tmp_path, "stage3.score_every=0")
     L = LabelSet.load(lab / "labels_train.h5")
     imgs = ImageCache(root / "training" / "image_2", L.frame_id)
     batch = next(iter(BatchLoader(imgs, L, CropParams.from_config(sec, True), 8, prefetch=0)))

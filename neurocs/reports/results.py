@@ -200,20 +200,11 @@ def replace_block(text: str, block: str, path) -> str:
     return text[:a] + block + text[b:]
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_difference(run: dict, ref: dict) -> list[str]:
     """The ``key=value`` settings of ``run``'s config that differ from ``ref``'s (run name, seed and the
     progress display aside). A field one of the two summaries lacks (added to the code after that run) is
     taken at its built-in default, which is what that run used."""
+    from neurocs.reports.report import _flat
     from neurocs.run.config import PipelineConfig, to_plain
     default = _flat(to_plain(PipelineConfig()))
     a, b = _flat(run.get("config", {})), _flat(ref.get("config", {}))

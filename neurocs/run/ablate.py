@@ -172,8 +172,7 @@ def verdicts(results: dict) -> dict[str, str]:
             out[name] = f"seed replicate of {res['replicate_of']}"
             continue
         row = by[name]
-        if res.get("claim") and res["claim"] != row.claim:        # a row resolved against its config (resolve_row)
-            row = SCOPE_TIGHT if name == SCOPE_TIGHT.name else row
+        claim = res.get("claim") or row.claim        # as run (resolve_row); older tables: the row's own
         ref = results.get(row.compare_to)
         if not row.compare_to or ref is None or res["pnp_fusion"] is None or ref["pnp_fusion"] is None:
             out[name] = "reference row" if not row.compare_to else "n/a (reference row not run)"
@@ -181,9 +180,9 @@ def verdicts(results: dict) -> dict[str, str]:
         a = res["pnp_fusion"]
         seeded = stats is not None and row.compare_to == "M"
         b = stats["mean"] if seeded else ref["pnp_fusion"]
-        holds = a >= b if row.claim == "at least as good as" else a < b
+        holds = a >= b if claim == "at least as good as" else a < b
         against = f"M's mean over {stats['n']} seeds" if seeded else row.compare_to
-        text = f"paper: {row.claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f}, {against})"
+        text = f"paper: {claim} {row.compare_to} → {'holds' if holds else 'does NOT hold'} ({a:.2f} vs {b:.2f}, {against})"
         if seeded:
             band = 2.0 * stats["sd"]
             text += (f"; within noise (|Δ| {abs(a - b):.2f} < 2 sd {band:.2f})" if abs(a - b) < band

@@ -72,7 +72,7 @@ RANGES: dict[str, tuple] = {
     "stage2.box_enlarge": _POS, "stage2.n_samples": _ATLEAST1, "stage2.batch_instances": _ATLEAST1,
     "stage2.compression_level": (lambda v: 0 <= v <= 9, "must be in 0..9"), "stage2.panels": _NONNEG,
     **{f"stage3.{k}": _ATLEAST1 for k in ("epochs", "batch_size", "decoder_channels", "score_channels", "pnp_stride",
-                                          "pnp_proposals", "pnp_iter", "val_every")},
+                                          "pnp_proposals", "pnp_iter", "val_every", "score_every")},
     **{f"stage3.{k}": _NONNEG for k in ("weight_decay", "jitter_pos", "jitter_scale", "w_mask", "w_nocs", "w_unc",
                                         "w_score", "size_noise", "num_workers", "prefetch")},
     **{f"stage3.{k}": _POS for k in ("lr", "enlarge", "pnp_huber_delta")},
