@@ -32,8 +32,8 @@ stage3:
   backbone_stages: 3        #   per crop, more steps in the same seconds (bench/bench_student.py, docs/RESULTS.md)
   decoder_channels: 32
   crop_size: 64
-  enlarge: 2.0              # the crop twice the box, with its context (paper: 1.0, configs/kitti.yaml): pnp and the
-                            #   paper's fusion up on 2 worlds x 3 seeds (docs/RESULTS.md), the NOCS error against the exact up
+  enlarge: 1.5              # the crop 1.5x the box, with some context (paper: 1.0, configs/kitti.yaml): pnp, the paper's
+                            #   fusion and the student's error better than at 1.0 and at 2.0 on 2 worlds x 3 seeds (docs/RESULTS.md)
   epochs: 50                # ~290 s of float32 training on 2 cores of ~200 GFLOP/s (bench_student)
   lr: 0.004
   nocs_loss: l1             # measured over 3 seeds: PnP + fusion 9.92 +- 1.36 AP40 3D Mod vs 5.88 +- 1.62 with l2 (README)

@@ -1,6 +1,6 @@
 # A longer synthetic run (issue 14's "longer configuration"): 3x the world, 4x the student's steps (64 epochs on
 # 3x the cars), L1 NOCS loss, bf16 only where the CPU has native bf16 (stage3.bf16: auto).
-# Measured (seed 0, the default's student with its crop twice the box; 2-core Sapphire-Rapids-class Xeon with
+# Measured with the crop twice the box, before the default moved to 1.5x (seed 0; 2-core Sapphire-Rapids-class Xeon with
 # AMX, float32 matmul 270 GFLOP/s, bf16 auto): 42 min wall, peak RSS 2.56 GB (stage 1 1,155 s of it shared with
 # a CI run and paused ~5 min, not a timing claim; stage 2 76 s, stage 3 955 s, stage 4 44 s, alone). AP40 3D
 # Moderate on its val split (docs/RESULTS.md): base 12.38, pnp 25.32 (2.05x), pnp_fusion 38.51 (3.11x),
@@ -39,7 +39,7 @@ stage3:
   backbone_stages: 3
   decoder_channels: 32
   crop_size: 64
-  enlarge: 2.0
+  enlarge: 1.5
   epochs: 64                # ~2,900 steps on the 85 % of the train frames not held out (the default: 50 epochs, ~750)
   lr: 0.004
   nocs_loss: l1
