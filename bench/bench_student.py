@@ -280,7 +280,7 @@ def main(argv=None) -> int:
         c = load_config(a.config, a.set + sets).stage3
         k = (c.enlarge, c.crop_size, c.mask_target)
         if k not in vals:
-            vl, vi = exact_label_set(ds_val, c.enlarge, c.crop_size, amodal=c.mask_target == "amodal")
+            vl, vi = exact_label_set(ds_val, c.enlarge, c.crop_size, amodal=c.mask_target in ("amodal", "amodal_occluded"))
             vals[k] = ((vl, vi), val_strata(ds_val, vl))
         rows.append(run_candidate(name, sets, a, a.set, (labels, images), vals[k][0], vals[k][1]))
         write_outputs(a.out, {"run": cfg.run.name, "budget_s": a.budget, "environment": env, "candidates": rows})

@@ -65,6 +65,15 @@ class LabelSet:
     nocs: np.ndarray         # [N, Sm, Sm, 3] float16
     mask: np.ndarray         # [N, Sm, Sm] uint8 GT visible mask
     labelled: np.ndarray | None = None  # [N, Sm, Sm] bool: the label exists (rendered occupancy > 0.5; sparse for raw sources)
+    occluded: np.ndarray | None = None  # [N] int: the label file's KITTI occlusion level (0 fully visible ... 3)
+    truncated: np.ndarray | None = None  # [N] float: the label file's KITTI truncation (0 ... 1)
+
+    def hidden(self, i: int) -> bool:
+        """Whether instance i's label says part of it is hidden: occluded (level >= 1) or truncated (> 0)."""
+        if self.occluded is None or self.truncated is None:
+            raise ValueError(f"{self.path}: this label set carries no occlusion / truncation levels "
+                             f"(stage3.mask_target = amodal_occluded needs them)")
+        return bool(self.occluded[i] >= 1 or self.truncated[i] > 0)
 
     def __len__(self) -> int:
         return len(self.row)
@@ -87,7 +96,8 @@ class LabelSet:
         take = lambda a: None if a is None else a[idx]  # noqa: E731
         return LabelSet(path=self.path, frame_id=self.frame_id[idx], row=self.row[idx], window=self.window[idx],
                         box=self.box[idx], bbox=self.bbox[idx], P2=self.P2[idx], nocs=self.nocs[idx],
-                        mask=self.mask[idx], labelled=take(self.labelled))
+                        mask=self.mask[idx], labelled=take(self.labelled), occluded=take(self.occluded),
+                        truncated=take(self.truncated))
 
     def frame_fraction(self, fraction: float, seed: int) -> "LabelSet":
         """The instances of a seeded random ``fraction`` of the frames (at least one frame), in file order:
@@ -134,7 +144,8 @@ class LabelSet:
             raise ValueError(f"{path}: non-finite NOCS in instances {bad[:10].tolist()}")
         return LabelSet(path=path, frame_id=idx["frame_id"], row=idx["row"].astype(np.int64),
                         window=idx["window"].astype(np.int64), box=idx["box"], bbox=idx["bbox"], P2=idx["P2"],
-                        nocs=nocs, mask=mask, labelled=labelled)
+                        nocs=nocs, mask=mask, labelled=labelled, occluded=idx["occluded"].astype(np.int64),
+                        truncated=idx["truncated"].astype(np.float64))
 
 
 class ImageCache:
@@ -203,7 +214,8 @@ class CropParams:
     flip_aug: bool = False
     photometric_aug: bool = False
     box_context: bool = False
-    amodal: bool = False          # stage3.mask_target = amodal (see make_sample)
+    amodal: bool = False          # stage3.mask_target = amodal / amodal_occluded (see make_sample)
+    amodal_hidden_only: bool = False  # amodal_occluded: the amodal target only for instances labelled hidden
 
     @staticmethod
     def from_config(sec, augment: bool) -> "CropParams":
@@ -211,7 +223,8 @@ class CropParams:
                           jitter_pos=sec.jitter_pos if augment else 0.0,
                           jitter_scale=sec.jitter_scale if augment else 0.0,
                           flip_aug=sec.flip_aug and augment, photometric_aug=sec.photometric_aug and augment,
-                          box_context=sec.box_context, amodal=sec.mask_target == "amodal")
+                          box_context=sec.box_context, amodal=sec.mask_target in ("amodal", "amodal_occluded"),
+                          amodal_hidden_only=sec.mask_target == "amodal_occluded")
 
 
 def _photometric(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -245,9 +258,11 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
     crop, win = crop_image(image, bbox, S, params.enlarge, params.mask_context)
     ctx = box_context(win, bbox, labels.other_boxes(i), S) if params.box_context else None
     m = labels.mask[i].astype(np.float32)
-    if params.amodal:
+    if params.amodal and (not params.amodal_hidden_only or labels.hidden(i)):
         # the amodal target: the mask is the visible mask united with where the label exists (a NeRF label's
-        # rendered silhouette, which fills what occluders hide), and NOCS is supervised wherever the label is
+        # rendered silhouette, which fills what occluders hide), and NOCS is supervised wherever the label is;
+        # with amodal_hidden_only only for an instance its label calls occluded or truncated (a fully visible
+        # car's amodal mask is its visible mask: the label's silhouette would only add its own errors)
         lab = m if labels.labelled is None else labels.labelled[i].astype(np.float32)
         m = np.maximum(m, lab)
     else:

@@ -424,7 +424,7 @@ def run(ctx: StageContext) -> dict:
         ds_val = KittiDataset(ctx.data.root, cfg.dataset.val_split, cfg.dataset, load_lidar=False, load_depth=False,
                               synthetic=True)
         val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress,
-                                            amodal=sec.mask_target == "amodal")
+                                            amodal=sec.mask_target in ("amodal", "amodal_occluded"))
     shard = ctx.shard
     board = open_board(ctx.work_dir, enabled=shard.is_main)     # TensorBoard beside metrics.jsonl
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,

@@ -193,6 +193,18 @@ def test_amodal_target_is_the_visible_mask_plus_the_label_and_nocs_there_is_the_
     np.testing.assert_array_equal(make_sample(img, plain, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)["mask"],
                                   vis_s["mask"])
     assert CropParams.from_config(load_config(None, ["stage3.mask_target=amodal"]).stage3, False).amodal
+    # amodal_occluded: the amodal target only where the label calls the car occluded or truncated; a car it
+    # calls fully visible keeps the visible target (its amodal mask is its visible mask)
+    gated = CropParams.from_config(load_config(None, ["stage3.mask_target=amodal_occluded",
+                                                      f"stage3.crop_size={S}", f"stage3.enlarge={enl}"]).stage3, False)
+    assert gated.amodal and gated.amodal_hidden_only
+    for occ, trunc, want in ((1, 0.0, amo_s), (0, 0.3, amo_s), (0, 0.0, vis_s)):
+        got = make_sample(img, dataclasses.replace(la, occluded=np.array([occ]), truncated=np.array([trunc])), 0, gated, None)
+        np.testing.assert_array_equal(got["mask"], want["mask"])
+        np.testing.assert_array_equal(got["nocs_valid"], want["nocs_valid"])
+        np.testing.assert_array_equal(got["nocs"], want["nocs"])
+    with pytest.raises(ValueError, match="mem: this label set carries no occlusion"):
+        make_sample(img, la, 0, gated, None)
     with pytest.raises(ConfigError, match="stage3.mask_target: 'full' is not one of"):
         load_config(None, ["stage3.mask_target=full"])
 
@@ -482,6 +494,24 @@ def test_jacobian_map_hand_checked_pixel():
     torch.testing.assert_close(J[:, 2].reshape(2, 64), Jr[..., 1, 1])
     torch.testing.assert_close(J[:, 3].reshape(2, 64), Jr[..., 1, 2])
     assert float(Jr[..., 0, 1].abs().max()) == 0 and float(Jr[..., 1, 0].abs().max()) == 0
+
+
+def test_label_set_load_reads_occlusion_levels(box_world, tmp_path):
+    """LabelSet.load carries the label file's occlusion / truncation levels (stage3.mask_target =
+    amodal_occluded gates on them), through subset too."""
+    import shutil
+    import h5py
+    _, _, lab = box_world
+    path = tmp_path / "labels_train.h5"
+    shutil.copy(lab / "labels_train.h5", path)
+    with h5py.File(path, "r+") as f:
+        f["occluded"][0] = 2
+        f["truncated"][1] = 0.4
+    L = LabelSet.load(path)
+    assert len(L) > 2 and L.occluded.dtype == np.int64 and L.truncated.dtype == np.float64
+    assert [L.hidden(i) for i in range(3)] == [True, True, False]
+    sub = L.subset([2, 0])
+    assert [sub.hidden(i) for i in range(2)] == [False, True]
 
 
 def test_pnp_on_batch_with_exact_nocs_gives_high_iou(box_world):

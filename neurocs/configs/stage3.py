@@ -23,7 +23,7 @@ class Stage3Config:
     enlarge: float = 1.0  # enlarge the crop box by this factor (visual-scope ablation)
     mask_context: bool = False  # zero the image outside the 2D box after enlarging (visual-scope ablation)
     box_context: bool = False  # two more input channels: the frame's other 2D boxes in front of / behind the target (by their bottom edge; GT boxes in training, detections at test; stage3_student/model.py box_context)
-    mask_target: Literal["visible", "amodal"] = "visible"  # what the mask head learns and NOCS is supervised on: the GT visible mask (and the label inside it), or the amodal silhouette = visible mask + where the label exists (the NeRF's rendered occupancy > 0.5 fills the parts hidden by occluders) with the label there; validated against the exact amodal mask, NOCS error on the visible pixels either way
+    mask_target: Literal["visible", "amodal", "amodal_occluded"] = "visible"  # what the mask head learns and NOCS is supervised on: the GT visible mask (and the label inside it), or the amodal silhouette = visible mask + where the label exists (the NeRF's rendered occupancy > 0.5 fills the parts hidden by occluders) with the label there; validated against the exact amodal mask, NOCS error on the visible pixels either way; amodal_occluded: the amodal target only for instances whose label says occluded (>= 1) or truncated (> 0), the visible one for the rest
     flip_aug: bool = True  # random horizontal flips with the NOCS lateral axis mirrored
     photometric_aug: bool = True  # brightness / contrast / colour jitter
     w_mask: float = 1.0  # weight of the foreground mask loss
