@@ -154,9 +154,10 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
     evaluation crops use, so no resampling error enters the reference. ``amodal`` (a student of
     ``mask_target: amodal``): the mask is the exact amodal (unoccluded) mask and ``labelled`` the visible
     one, so the mask is judged against the amodal silhouette and the NOCS still on the visible pixels, the
-    only ones whose exact NOCS is the instance's own."""
+    only ones whose exact NOCS is the instance's own. The set carries the labels' occlusion / truncation
+    levels (``mask_target: amodal_occluded`` judges a car its label calls fully visible on its visible mask)."""
     from neurocs.utils.progress import progress_bar as tqdm  # tqdm on a terminal, a line every N s in a log
-    fids, rows, wins, boxes, bboxes, P2s, nocs, masks, visible = [], [], [], [], [], [], [], [], []
+    fids, rows, wins, boxes, bboxes, P2s, nocs, masks, visible, occl, trunc = [], [], [], [], [], [], [], [], [], [], []
     imgs: dict[str, np.ndarray] = {}
     for fid in tqdm(ds.frame_ids, desc="exact val", disable=not progress, leave=False):
         fr = ds.frame(fid)
@@ -174,6 +175,8 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
             wins.append(win)
             boxes.append(np.concatenate([L.dims[r], L.loc[r], [L.ry[r]]]))
             bboxes.append(L.bbox[r])
+            occl.append(int(L.occluded[r]))
+            trunc.append(float(L.truncated[r]))
             P2s.append(fr.calib.P2)
             nocs.append(crop_resize(fr.exact.nocs.astype(np.float32), win, (size, size), nearest=True).astype(np.float16))
             vis = crop_resize((fr.exact.instance == r + 1).astype(np.uint8), win, (size, size), nearest=True)
@@ -187,7 +190,8 @@ def exact_label_set(ds: KittiDataset, enlarge: float, size: int, progress: bool 
         raise ValueError(f"{ds.root}: split {ds.split} has no instances for the exact evaluation")
     ls = LabelSet(path=ds.root / "exact", frame_id=np.array(fids), row=np.array(rows), window=np.array(wins),
                   box=np.array(boxes), bbox=np.array(bboxes), P2=np.array(P2s), nocs=np.stack(nocs), mask=np.stack(masks),
-                  labelled=np.stack(visible) if amodal else None)
+                  labelled=np.stack(visible) if amodal else None, occluded=np.array(occl, np.int64),
+                  truncated=np.array(trunc, np.float64))
     return ls, ImageCache.from_arrays(ds.train_dir / ds.cfg.image_dir, imgs)
 
 

@@ -799,3 +799,12 @@ def test_exact_amodal_set_judges_the_mask_on_the_amodal_silhouette_and_nocs_on_t
         s = make_sample(images[amo.frame_id[i]], amo, int(i), params, None)
         np.testing.assert_array_equal(s["nocs_valid"], vis.mask[i] > 0)
         np.testing.assert_array_equal(s["mask"] > 0.5, amo.mask[i] > 0)
+    # the labels' occlusion / truncation levels travel with it (from the frames' label files); the gated
+    # target (amodal_occluded) takes the amodal mask where they say hidden, the visible one elsewhere
+    np.testing.assert_array_equal(amo.occluded, [ds.frame(f).labels.occluded[r] for f, r in zip(amo.frame_id, amo.row)])
+    hidden = np.array([amo.hidden(i) for i in range(len(amo))])
+    assert hidden.any() and (~hidden).any()
+    gated = CropParams(crop_size=32, amodal=True, amodal_hidden_only=True)
+    for i in list(np.flatnonzero(hidden)[:2]) + list(np.flatnonzero(~hidden)[:2]):
+        s = make_sample(images[amo.frame_id[i]], amo, int(i), gated, None)
+        np.testing.assert_array_equal(s["mask"] > 0.5, (amo.mask[i] if hidden[i] else vis.mask[i]) > 0)
