@@ -89,7 +89,7 @@ def _kill_when(cmd: list[str], ready, timeout: float = 300.0) -> None:
                 pytest.fail(f"the run ended (rc {p.returncode}) before it could be killed")
             if time.time() - t0 > timeout:
                 pytest.fail("timed out waiting for the kill point")
-            time.sleep(0.05)
+            time.sleep(0.01)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
@@ -119,15 +119,20 @@ def test_sigkill_during_stages_1_and_2_then_rerun_equals_uninterrupted(tiny_run)
     worst = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
     assert worst == 0.0, f"resumed stage-1 model differs from the uninterrupted one by {worst}"
 
-    # stage 2: kill once the partial label file has rendered instances
+    # stage 2: kill once a partial label file has rendered instances, or the train file is complete and the
+    # val file under way (either is a kill mid-stage; the stage renders fast, so the window is wide only
+    # with both: a kill point of one flushed batch alone raced the end of the run)
     def s2_ready():
-        for p in stage_dir.glob("stage2_labels/.*.partial/labels_train.h5.partial"):
-            try:
-                with h5py.File(p, "r", locking=False) as f:
-                    if f["done"][...].sum() >= 16:
-                        return True
-            except (OSError, KeyError):
-                pass
+        for d in stage_dir.glob("stage2_labels/.*.partial"):
+            if (d / "labels_train.h5").exists():
+                return True
+            for p in d.glob("labels_*.h5.partial"):
+                try:
+                    with h5py.File(p, "r", locking=False) as f:
+                        if f["done"][...].sum() >= 1:
+                            return True
+                except (OSError, KeyError):
+                    pass
         return False
     _kill_when(CLI + _args(tmp, runs) + ["run", "--stages", "2"], s2_ready)
     r = CliRunner().invoke(main, _args(tmp, runs) + ["run", "--stages", "2"], catch_exceptions=False)
