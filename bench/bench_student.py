@@ -249,7 +249,7 @@ def main(argv=None) -> int:
     from neurocs.data.dataset import KittiDataset
     from neurocs.utils.hw import cpu_model
     from neurocs.reports.report import matmul_gflops
-    from stage3_student.data import ImageCache, LabelSet
+    from stage3_student.data import ImageCache, LabelSet, amodal_target
     from stage3_student.driver import exact_label_set
     torch.set_num_threads(a.threads)
     cands = [parse_candidate(c) for c in (a.cand or ["default:"])]
@@ -280,7 +280,7 @@ def main(argv=None) -> int:
         c = load_config(a.config, a.set + sets).stage3
         k = (c.enlarge, c.crop_size, c.mask_target)
         if k not in vals:
-            vl, vi = exact_label_set(ds_val, c.enlarge, c.crop_size, amodal=c.mask_target in ("amodal", "amodal_occluded"))
+            vl, vi = exact_label_set(ds_val, c.enlarge, c.crop_size, amodal=amodal_target(c.mask_target))
             vals[k] = ((vl, vi), val_strata(ds_val, vl))
         rows.append(run_candidate(name, sets, a, a.set, (labels, images), vals[k][0], vals[k][1]))
         write_outputs(a.out, {"run": cfg.run.name, "budget_s": a.budget, "environment": env, "candidates": rows})

@@ -47,7 +47,7 @@ from neurocs.data.labels_h5 import open_label_file, read_index
 from .model import box_context, crop_image, jitter_box
 
 __all__ = ["LabelSet", "ImageCache", "CropParams", "Batch", "flip_p2", "flip_window", "flip_box",
-           "make_sample", "collate", "BatchLoader"]
+           "make_sample", "collate", "BatchLoader", "amodal_target"]
 
 
 # ---------------------------------------------------------------------------------------------- inputs
@@ -214,8 +214,7 @@ class CropParams:
     flip_aug: bool = False
     photometric_aug: bool = False
     box_context: bool = False
-    amodal: bool = False          # stage3.mask_target = amodal / amodal_occluded (see make_sample)
-    amodal_hidden_only: bool = False  # amodal_occluded: the amodal target only for instances labelled hidden
+    mask_target: str = "visible"  # stage3.mask_target: visible | amodal | amodal_occluded (see make_sample)
 
     @staticmethod
     def from_config(sec, augment: bool) -> "CropParams":
@@ -223,8 +222,13 @@ class CropParams:
                           jitter_pos=sec.jitter_pos if augment else 0.0,
                           jitter_scale=sec.jitter_scale if augment else 0.0,
                           flip_aug=sec.flip_aug and augment, photometric_aug=sec.photometric_aug and augment,
-                          box_context=sec.box_context, amodal=sec.mask_target in ("amodal", "amodal_occluded"),
-                          amodal_hidden_only=sec.mask_target == "amodal_occluded")
+                          box_context=sec.box_context, mask_target=sec.mask_target)
+
+
+def amodal_target(mask_target: str) -> bool:
+    """Whether a ``stage3.mask_target`` teaches the amodal silhouette (for every car or for the hidden ones):
+    its exact validation set then judges the mask on the exact amodal mask."""
+    return mask_target in ("amodal", "amodal_occluded")
 
 
 def _photometric(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -258,10 +262,10 @@ def make_sample(image: np.ndarray, labels: LabelSet, i: int, params: CropParams,
     crop, win = crop_image(image, bbox, S, params.enlarge, params.mask_context)
     ctx = box_context(win, bbox, labels.other_boxes(i), S) if params.box_context else None
     m = labels.mask[i].astype(np.float32)
-    if params.amodal and (not params.amodal_hidden_only or labels.hidden(i)):
+    if params.mask_target == "amodal" or (params.mask_target == "amodal_occluded" and labels.hidden(i)):
         # the amodal target: the mask is the visible mask united with where the label exists (a NeRF label's
         # rendered silhouette, which fills what occluders hide), and NOCS is supervised wherever the label is;
-        # with amodal_hidden_only only for an instance its label calls occluded or truncated (a fully visible
+        # amodal_occluded: only for an instance its label calls occluded or truncated (a fully visible
         # car's amodal mask is its visible mask: the label's silhouette would only add its own errors)
         lab = m if labels.labelled is None else labels.labelled[i].astype(np.float32)
         m = np.maximum(m, lab)

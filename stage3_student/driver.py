@@ -39,7 +39,7 @@ from neurocs.run.stage import (DataReads, DataSource, StageContext, StageSpec, k
 from neurocs.train.tb import open_board
 from neurocs.train.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
-from .data import BatchLoader, CropParams, ImageCache, LabelSet
+from .data import BatchLoader, CropParams, ImageCache, LabelSet, amodal_target
 from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
 from neurocs.utils.hw import resolve_bf16
 
@@ -428,7 +428,7 @@ def run(ctx: StageContext) -> dict:
         ds_val = KittiDataset(ctx.data.root, cfg.dataset.val_split, cfg.dataset, load_lidar=False, load_depth=False,
                               synthetic=True)
         val_sets["exact"] = exact_label_set(ds_val, sec.enlarge, sec.crop_size, ctx.progress,
-                                            amodal=sec.mask_target in ("amodal", "amodal_occluded"))
+                                            amodal=amodal_target(sec.mask_target))
     shard = ctx.shard
     board = open_board(ctx.work_dir, enabled=shard.is_main)     # TensorBoard beside metrics.jsonl
     res = train_student(sec, labels, images, ctx.work_dir, device=ctx.device, seed=cfg.run.seed,

@@ -181,7 +181,7 @@ def test_amodal_target_is_the_visible_mask_plus_the_label_and_nocs_there_is_the_
                   P2=P2[None], nocs=np.where(silhouette[..., None], own, 0).astype(np.float16)[None],
                   mask=visible.astype(np.uint8)[None], labelled=silhouette[None])
     vis_s = make_sample(img, la, 0, CropParams(crop_size=S, enlarge=enl), None)
-    amo_s = make_sample(img, la, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)
+    amo_s = make_sample(img, la, 0, CropParams(crop_size=S, enlarge=enl, mask_target="amodal"), None)
     np.testing.assert_array_equal(vis_s["mask"] > 0.5, visible)
     np.testing.assert_array_equal(vis_s["nocs_valid"], visible)
     np.testing.assert_array_equal(amo_s["mask"] > 0.5, silhouette)
@@ -190,14 +190,17 @@ def test_amodal_target_is_the_visible_mask_plus_the_label_and_nocs_there_is_the_
     assert np.abs(amo_s["nocs"][visible] - vis_s["nocs"][visible]).max() == 0
     # without a labelled map (the exact sets of a visible student) the amodal target is the mask itself
     plain = dataclasses.replace(la, labelled=None)
-    np.testing.assert_array_equal(make_sample(img, plain, 0, CropParams(crop_size=S, enlarge=enl, amodal=True), None)["mask"],
+    np.testing.assert_array_equal(make_sample(img, plain, 0, CropParams(crop_size=S, enlarge=enl, mask_target="amodal"), None)["mask"],
                                   vis_s["mask"])
-    assert CropParams.from_config(load_config(None, ["stage3.mask_target=amodal"]).stage3, False).amodal
+    assert CropParams.from_config(load_config(None, ["stage3.mask_target=amodal"]).stage3, False).mask_target == "amodal"
     # amodal_occluded: the amodal target only where the label calls the car occluded or truncated; a car it
     # calls fully visible keeps the visible target (its amodal mask is its visible mask)
     gated = CropParams.from_config(load_config(None, ["stage3.mask_target=amodal_occluded",
                                                       f"stage3.crop_size={S}", f"stage3.enlarge={enl}"]).stage3, False)
-    assert gated.amodal and gated.amodal_hidden_only
+    assert gated.mask_target == "amodal_occluded"
+    # both amodal targets are validated on the exact amodal mask (driver / bench build the exact set by this)
+    from stage3_student.data import amodal_target
+    assert [amodal_target(t) for t in ("visible", "amodal", "amodal_occluded")] == [False, True, True]
     for occ, trunc, want in ((1, 0.0, amo_s), (0, 0.3, amo_s), (0, 0.0, vis_s)):
         got = make_sample(img, dataclasses.replace(la, occluded=np.array([occ]), truncated=np.array([trunc])), 0, gated, None)
         np.testing.assert_array_equal(got["mask"], want["mask"])
@@ -794,7 +797,7 @@ def test_exact_amodal_set_judges_the_mask_on_the_amodal_silhouette_and_nocs_on_t
     assert np.all(amo.mask >= vis.mask)
     grown = (amo.mask > vis.mask).sum((1, 2))
     assert (grown > 0).sum() >= 2, grown                       # occluded cars gain their hidden part
-    params = CropParams(crop_size=32, amodal=True)
+    params = CropParams(crop_size=32, mask_target="amodal")
     for i in np.flatnonzero(grown > 0)[:3]:
         s = make_sample(images[amo.frame_id[i]], amo, int(i), params, None)
         np.testing.assert_array_equal(s["nocs_valid"], vis.mask[i] > 0)
@@ -804,7 +807,7 @@ def test_exact_amodal_set_judges_the_mask_on_the_amodal_silhouette_and_nocs_on_t
     np.testing.assert_array_equal(amo.occluded, [ds.frame(f).labels.occluded[r] for f, r in zip(amo.frame_id, amo.row)])
     hidden = np.array([amo.hidden(i) for i in range(len(amo))])
     assert hidden.any() and (~hidden).any()
-    gated = CropParams(crop_size=32, amodal=True, amodal_hidden_only=True)
+    gated = CropParams(crop_size=32, mask_target="amodal_occluded")
     for i in list(np.flatnonzero(hidden)[:2]) + list(np.flatnonzero(~hidden)[:2]):
         s = make_sample(images[amo.frame_id[i]], amo, int(i), gated, None)
         np.testing.assert_array_equal(s["mask"] > 0.5, (amo.mask[i] if hidden[i] else vis.mask[i]) > 0)

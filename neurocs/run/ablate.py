@@ -48,7 +48,7 @@ ROWS: tuple[AblationRow, ...] = (
 
 
 # the visual-scope row where the configured crop is already wider than the paper's (the synthetic default's
-# stage3.enlarge = 2): the paper's tight crop, whose claim is then that it is at least as good as M
+# stage3.enlarge = 1.5): the paper's tight crop, whose claim is then that it is at least as good as M
 SCOPE_TIGHT = AblationRow("scene", "the paper's tight crop (enlarge 1.0; the config's crop is wider)",
                           ("stage3.enlarge=1.0",), compare_to="M", claim="at least as good as")
 
