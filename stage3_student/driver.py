@@ -40,7 +40,8 @@ from neurocs.train.tb import open_board
 from neurocs.train.training import MetricsWriter, ProgressHook, TrainingRun, global_terms
 
 from .data import BatchLoader, CropParams, ImageCache, LabelSet, amodal_target
-from .losses import (LossTerms, PnPOptions, mask_loss, nocs_loss, pnp_on_batch, score_loss, uncertainty_nll)
+from .losses import (LossTerms, PnPOptions, mask_loss, nocs_bins_loss, nocs_channel_weights, nocs_loss, pnp_on_batch,
+                     score_loss, uncertainty_nll)
 from neurocs.utils.hw import resolve_bf16
 
 from .model import Student, load_pretrained_backbone
@@ -57,7 +58,7 @@ def build_student(sec, device: str = "cpu") -> Student:
     m = Student(backbone=sec.backbone, crop_size=sec.crop_size, enlarge=sec.enlarge, mask_context=sec.mask_context,
                 decoder_channels=sec.decoder_channels, score_channels=sec.score_channels,
                 bf16=resolve_bf16(sec.bf16, device), backbone_width=sec.backbone_width,
-                backbone_stages=sec.backbone_stages, box_context=sec.box_context)
+                backbone_stages=sec.backbone_stages, box_context=sec.box_context, nocs_bins=sec.nocs_bins)
     m.meta["bf16"] = m.bf16
     if sec.pretrained:
         if sec.backbone_width != 64:
@@ -120,7 +121,12 @@ class ShardLoss(torch.nn.Module):
         pred = model(batch.crops)
         f = torch.tensor(loss_denominators(batch), dtype=dens.dtype, device=dens.device) / dens   # exactly 1 for one rank
         lm = mask_loss(pred.fg_prob, batch.mask, sec.mask_loss, pred.mask_logit) * f[0]
-        ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid, sec.nocs_loss) * f[1]
+        cw = None if sec.nocs_weighting == "nocs" else nocs_channel_weights(
+            torch.from_numpy(geo.dims_hwl_to_lhw(batch.box[:, :3].cpu().numpy())).to(pred.nocs.device), sec.nocs_weighting)
+        if pred.nocs_logits is not None:
+            ln = nocs_bins_loss(pred.nocs_logits, batch.nocs, batch.nocs_valid, cw) * f[1]
+        else:
+            ln = nocs_loss(pred.nocs, batch.nocs, batch.nocs_valid, sec.nocs_loss, cw) * f[1]
         lu = uncertainty_nll(pred.log_sigma, pred.nocs, batch.nocs, batch.nocs_valid) * f[2]
         ls = torch.zeros((), device=lm.device)
         if sec.score_head and with_score:

@@ -4,7 +4,14 @@
 * NOCS (``kind``): ``l2`` squared error summed over the 3 channels; ``l1`` absolute error summed over the
   channels (its minimizer is the median, so it regresses less toward the mean NOCS than L2 does: a shrunk
   NOCS map puts the car too close through PnP); ``smooth_l1`` Huber with beta = SMOOTH_L1_BETA NOCS units
-  (L2 below, L1 above); each a mean over the pixels where the GT mask > 0.5.
+  (L2 below, L1 above); each a mean over the pixels where the GT mask > 0.5. ``bins`` (a binned head,
+  :func:`nocs_bins_loss`): the cross-entropy of each axis's bin logits with the two-hot target (the NOCS
+  value split between its two nearest bin centres in proportion to its distance from them, so that the
+  decoded mean of a distribution on those two bins is the value itself: the loss of Distribution Focal
+  Loss, Li et al. 2020), summed over the axes, mean over the same pixels. ``metric`` channel weights
+  (``nocs_weighting: metric``) multiply each axis's error by the car's size along it over the mean of its
+  three sizes: the loss then weighs a centimetre alike on every axis, as the PnP's residuals do (on NOCS
+  units a centimetre along a 4 m length weighs 2.5x less than along a 1.6 m width).
 * uncertainty: Laplace negative log-likelihood of the NOCS error with one scale per pixel,
   ``mean_c( |o_c - ô_c| / sigma + log sigma )`` (+ const) with ``sigma = exp(log_sigma)`` in NOCS units, on the
   same pixels, with the predicted NOCS *detached* (the uncertainty explains the error; it cannot shrink
@@ -32,7 +39,7 @@ from neurocs.geometry.pnp import solve_pnp_4dof
 from .data import Batch
 from .model import StudentPrediction, jacobian_map
 
-__all__ = ["mask_loss", "nocs_loss", "uncertainty_nll", "score_loss", "PnPOptions", "ScoreTargets",
+__all__ = ["mask_loss", "nocs_loss", "nocs_bins_loss", "two_hot", "nocs_channel_weights", "uncertainty_nll", "score_loss", "PnPOptions", "ScoreTargets",
            "pnp_on_batch", "crop_correspondences", "box_iou_pairs", "LossTerms"]
 
 
@@ -52,9 +59,21 @@ def mask_loss(fg_prob: Tensor, mask: Tensor, kind: str = "l2", logit: Tensor | N
 SMOOTH_L1_BETA = 0.05   # NOCS units (5 % of the box size) where smooth_l1 turns from quadratic to linear
 
 
-def nocs_loss(nocs: Tensor, target: Tensor, valid: Tensor, kind: str = "l2") -> Tensor:
+def nocs_channel_weights(size_lhw: Tensor, weighting: str = "nocs") -> Tensor | None:
+    """Per-instance weights [B, 3] of the NOCS axes (see the module docstring): None for ``nocs`` (all 1),
+    ``size / mean(size)`` for ``metric``. size_lhw [B, 3] metres (l, h, w)."""
+    if weighting == "nocs":
+        return None
+    if weighting == "metric":
+        s = size_lhw.float()
+        return s / s.mean(1, keepdim=True).clamp(min=1e-6)
+    raise ValueError(f"nocs_channel_weights: unknown weighting {weighting!r} (nocs, metric)")
+
+
+def nocs_loss(nocs: Tensor, target: Tensor, valid: Tensor, kind: str = "l2", weights: Tensor | None = None) -> Tensor:
     """nocs, target [B, S, S, 3]; valid [B, S, S] bool -> per-pixel error summed over the channels, mean over
-    valid pixels. kind: "l2" (squared), "l1" (absolute) or "smooth_l1" (Huber, SMOOTH_L1_BETA)."""
+    valid pixels. kind: "l2" (squared), "l1" (absolute) or "smooth_l1" (Huber, SMOOTH_L1_BETA). weights
+    [B, 3] (:func:`nocs_channel_weights`) multiply each instance's channel errors; None = 1."""
     v = valid.to(nocs.dtype)
     d = nocs - target
     if kind == "l2":
@@ -66,7 +85,67 @@ def nocs_loss(nocs: Tensor, target: Tensor, valid: Tensor, kind: str = "l2") -> 
         e = torch.where(a < SMOOTH_L1_BETA, 0.5 * d ** 2 / SMOOTH_L1_BETA, a - 0.5 * SMOOTH_L1_BETA)
     else:
         raise ValueError(f"nocs_loss: unknown kind {kind!r} (l2, l1, smooth_l1)")
+    if weights is not None:
+        e = e * weights.to(e)[:, None, None, :]
     return (e.sum(-1) * v).sum() / v.sum().clamp(min=1.0)
+
+
+def _two_hot_parts(target: Tensor, num_bins: int) -> tuple[Tensor, Tensor]:
+    """(lower bin index i [...] long, weight f [...] of bin i + 1) of the two-hot encoding (:func:`two_hot`)."""
+    K = int(num_bins)
+    u = ((target.float() + 0.5) * K - 0.5).clamp(0.0, K - 1.0)       # position in bin-centre units
+    i = u.floor().clamp(max=K - 2).long()
+    return i, u - i
+
+
+def two_hot(target: Tensor, num_bins: int) -> Tensor:
+    """NOCS values [...] in (-0.5, 0.5) -> [..., K] two-hot weights over the bins of
+    :func:`stage3_student.model.bin_centres`: ``1 - f`` on bin ``i`` and ``f`` on bin ``i + 1`` where the value
+    is ``c_i + f / K`` (values beyond the outer centres go wholly to the outer bin). Sums to 1; the mean of
+    the centres under it is the value (clipped to the outer centres)."""
+    i, f = _two_hot_parts(target, num_bins)
+    out = torch.zeros(*target.shape, int(num_bins), device=target.device)
+    out.scatter_(-1, i.unsqueeze(-1), (1.0 - f).unsqueeze(-1))
+    out.scatter_add_(-1, (i + 1).unsqueeze(-1), f.unsqueeze(-1))
+    return out
+
+
+def pooled_two_hot(target: Tensor, valid: Tensor, cell: int, num_bins: int) -> Tensor:
+    """target [B, S, S, 3], valid [B, S, S] -> [B, S/cell, S/cell, 3, K]: per cell of ``cell x cell`` crop
+    pixels the sum of its valid pixels' two-hot targets (built by one scatter-add, never at full
+    resolution: ``two_hot(target) * valid`` summed over each cell is its slow reference)."""
+    B, S, S2, A = target.shape
+    r, K = int(cell), int(num_bins)
+    h, w = S // r, S2 // r
+    v = valid.bool()
+    i, f = _two_hot_parts(torch.where(v[..., None], target.float(), torch.zeros((), device=target.device)), K)
+    ys = torch.arange(S, device=target.device) // r
+    xs = torch.arange(S2, device=target.device) // r
+    c = (torch.arange(B, device=target.device)[:, None, None] * h + ys[None, :, None]) * w + xs[None, None, :]
+    base = ((c[..., None] * A + torch.arange(A, device=target.device)) * K + i)[v]          # [N, 3]
+    f = f[v]
+    out = torch.zeros(B * h * w * A * K, device=target.device)
+    out.index_add_(0, base.reshape(-1), (1.0 - f).reshape(-1))
+    out.index_add_(0, (base + 1).reshape(-1), f.reshape(-1))
+    return out.view(B, h, w, A, K)
+
+
+def nocs_bins_loss(logits: Tensor, target: Tensor, valid: Tensor, weights: Tensor | None = None) -> Tensor:
+    """logits [B, h, w, 3, K] at the decoder's resolution (h = S / r); target [B, S, S, 3]; valid [B, S, S]
+    bool -> the two-hot cross-entropy of every valid crop pixel with the logits of the cell it lies in
+    (the cross-entropy of the nearest-upsampled logits: per cell, that with the sum of its r x r pixels'
+    two-hot targets, :func:`pooled_two_hot`), summed over the axes (each times its weight [B, 3] if
+    given), mean over valid pixels."""
+    B, h, w, A, K = logits.shape
+    S = target.shape[1]
+    r = S // h
+    if A != 3 or r * h != S or r * w != target.shape[2]:
+        raise ValueError(f"nocs_bins_loss: logits {tuple(logits.shape)} do not tile the target {tuple(target.shape)}")
+    t = pooled_two_hot(target, valid, r, K)
+    ce = -(t * torch.log_softmax(logits.float(), -1)).sum(-1)                # [B, h, w, 3]
+    if weights is not None:
+        ce = ce * weights.to(ce)[:, None, None, :]
+    return ce.sum() / valid.sum().clamp(min=1).to(ce)
 
 
 def uncertainty_nll(log_sigma: Tensor, nocs: Tensor, target: Tensor, valid: Tensor) -> Tensor:

@@ -22,6 +22,15 @@ Outputs (per crop pixel, at full crop resolution)
 * ``fg_prob``   [B, S, S] foreground probability (sigmoid), trained by L2 to the GT visible mask.
 * ``nocs``      [B, S, S, 3] NOCS ``o = X_obj / [l, h, w]`` in (-0.5, 0.5) (``0.5 tanh``), object frame of
   :mod:`neurocs.geometry` (x length, y down, z width) of the surface point seen at the pixel.
+  With ``nocs_bins`` = K > 0 (the NOCS paper's classification head) each axis is instead K logits over bins
+  of width 1/K centred at ``c_k = -0.5 + (k + 0.5) / K`` (``nocs_logits`` [B, S/2, S/2, 3, K] at the decoder's
+  resolution, trained by the
+  cross-entropy with the two-hot target, losses.py) and ``nocs`` is decoded from their softmax by
+  :func:`decode_nocs_bins`: the probability-weighted mean of the bin centres in a window of
+  ``NOCS_BINS_WINDOW`` bins either side of the most likely one (the loss's optimum for a value between two
+  centres, the two-hot distribution, decodes to the value itself). The decoder follows a mode of the
+  distribution where regression (even L1's median) lands between two modes, e.g. between the front and
+  the back of a car whose crop does not tell them apart.
 * ``log_sigma`` [B, S, S] log of the Laplace scale of the NOCS error (NOCS units; see losses.py).
 * ``weight``    [B, S, S] PnP weight = ``fg_prob * exp(-log_sigma)``, normalized per object to mean 1 over
   its foreground pixels (``fg_prob > 0.5``; over all pixels if it has none).
@@ -30,7 +39,9 @@ Outputs (per crop pixel, at full crop resolution)
 Horizontal flip (test-time augmentation): a flipped crop shows the mirrored car whose NOCS is
 ``(o_x, o_y, -o_z)`` (:func:`neurocs.geometry.flip_nocs_horizontal`). TTA runs the network on the crop and
 on its mirror, maps the mirror's outputs back (flip the maps horizontally, negate ``o_z``) and averages
-``fg_prob``, ``nocs`` and ``log_sigma``; ``features`` are those of the unflipped crop.
+``fg_prob``, ``nocs`` and ``log_sigma``; ``features`` are those of the unflipped crop. A binned head averages
+the bin probabilities instead (the mirror's o_z bins reversed: the centres are symmetric about 0) and
+decodes the average, so that the two passes cannot average two different modes.
 
 Score head: from the features, the predicted NOCS and the Jacobian map at the PnP solution (both
 *detached*: its loss trains only the features path and the head itself) plus the detached PnP weight and
@@ -58,7 +69,8 @@ from neurocs.geometry.pnp import jacobian_wrt_t
 
 __all__ = ["BasicBlock", "Bottleneck", "ResNet", "resnet", "load_pretrained_backbone", "StudentPrediction",
            "Student", "load_student", "jacobian_map", "crop_image", "jitter_box", "flip_prediction",
-           "box_context", "JAC_SCALE", "IMAGENET_MEAN", "IMAGENET_STD", "BOX_CONTEXT_CHANNELS"]
+           "box_context", "JAC_SCALE", "IMAGENET_MEAN", "IMAGENET_STD", "BOX_CONTEXT_CHANNELS", "bin_centres",
+           "decode_nocs_bins", "NOCS_BINS_WINDOW", "MAX_NOCS_BINS"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -66,6 +78,8 @@ JAC_SCALE = 20.0          # the Jacobian map (1/Z and X/Z^2 terms, 1/m) enters t
 LOG_SIGMA_RANGE = (-7.0, 3.0)  # log_sigma is clamped to this range (NOCS units)
 BOX_CONTEXT_CHANNELS = 2  # box_context: other boxes in front of / behind the target
 SAME_OBJECT_IOU = 0.7     # box_context: another box overlapping the target this much is the same object
+NOCS_BINS_WINDOW = 1      # binned NOCS: decode from the most likely bin and this many bins either side
+MAX_NOCS_BINS = 256       # binned NOCS: the most bins per axis a student may have
 
 
 # ----------------------------------------------------------------------------------------------- ResNet
@@ -247,15 +261,47 @@ class StudentPrediction:
     log_sigma: Tensor    # [B, S, S] log Laplace scale of the NOCS error (NOCS units)
     features: Tensor     # [B, C, S/2, S/2] decoder features (score head input)
     mask_logit: Tensor | None = None  # [B, S, S] pre-sigmoid mask (training; None after TTA)
+    nocs_logits: Tensor | None = None  # [B, h, w, 3, K] bin logits of a binned head at the decoder's resolution
+    #                                    (h = w = S/2; None: regression, or after predict())
+
+
+def bin_centres(num_bins: int, device=None, dtype=torch.float32) -> Tensor:
+    """[K] centres ``-0.5 + (k + 0.5) / K`` of the K equal NOCS bins of (-0.5, 0.5)."""
+    K = int(num_bins)
+    return (torch.arange(K, device=device, dtype=dtype) + 0.5) / K - 0.5
+
+
+def decode_nocs_bins(prob: Tensor, window: int = NOCS_BINS_WINDOW, size: int | None = None) -> Tensor:
+    """Bin probabilities [B, h, w, 3, K] (summing to 1 over K) -> NOCS [B, h, w, 3]: per pixel and axis the
+    mean of the bin centres weighted by their probabilities over the ``2 window + 1`` bins centred on the
+    most likely bin (shifted inside the range at its ends), renormalized. ``size``: the decoded map resized bilinearly to
+    [B, size, size, 3] (the logits live at the decoder's resolution). Not differentiable through the
+    argmax (inference and the detached uses in training)."""
+    if prob.ndim != 5 or prob.shape[3] != 3:
+        raise ValueError(f"decode_nocs_bins: prob must be [B, h, w, 3, K], got {tuple(prob.shape)}")
+    K = prob.shape[4]
+    W = min(int(window), (K - 1) // 2)
+    lo = (prob.argmax(-1, keepdim=True) - W).clamp(0, K - 1 - 2 * W)
+    idx = lo + torch.arange(2 * W + 1, device=prob.device)                       # [B, h, w, 3, 2W + 1]
+    p = prob.gather(-1, idx)
+    o = (p * bin_centres(K, prob.device, prob.dtype)[idx]).sum(-1) / p.sum(-1).clamp(min=1e-12)   # [B, h, w, 3]
+    if size is not None and tuple(o.shape[1:3]) != (int(size), int(size)):
+        o = F.interpolate(o.permute(0, 3, 1, 2), size=(int(size), int(size)), mode="bilinear",
+                          align_corners=False).permute(0, 2, 3, 1)
+    return o
 
 
 def flip_prediction(p: StudentPrediction) -> StudentPrediction:
     """Map the prediction on a horizontally flipped crop back onto the unflipped crop: flip every map
     along the crop's width and negate the NOCS lateral axis o_z (geometry.flip_nocs_horizontal)."""
     nocs = p.nocs.flip(2) * p.nocs.new_tensor([1.0, 1.0, -1.0])
+    lg = None
+    if p.nocs_logits is not None:       # o_z -> -o_z reverses the o_z bins (their centres are symmetric)
+        lg = p.nocs_logits.flip(2)     # [B, h, w, 3, K]: w is the crop's width
+        lg = torch.cat([lg[..., :2, :], lg[..., 2:, :].flip(-1)], -2)
     return StudentPrediction(fg_prob=p.fg_prob.flip(2), nocs=nocs, weight=p.weight.flip(2),
                              log_sigma=p.log_sigma.flip(2), features=p.features.flip(3),
-                             mask_logit=None if p.mask_logit is None else p.mask_logit.flip(2))
+                             mask_logit=None if p.mask_logit is None else p.mask_logit.flip(2), nocs_logits=lg)
 
 
 def pnp_weight(fg_prob: Tensor, log_sigma: Tensor) -> Tensor:
@@ -330,7 +376,8 @@ class Student(nn.Module):
 
     def __init__(self, backbone: str = "resnet18", crop_size: int = 64, enlarge: float = 1.0,
                  mask_context: bool = False, decoder_channels: int = 64, score_channels: int = 64,
-                 bf16: bool = True, backbone_width: int = 64, backbone_stages: int = 4, box_context: bool = False):
+                 bf16: bool = True, backbone_width: int = 64, backbone_stages: int = 4, box_context: bool = False,
+                 nocs_bins: int = 0):
         super().__init__()
         stride = 32 if int(backbone_stages) == 4 else 16
         if crop_size % stride:
@@ -344,6 +391,12 @@ class Student(nn.Module):
             self.kwargs["backbone_stages"] = int(backbone_stages)
         if box_context:
             self.kwargs["box_context"] = True
+        nb = int(nocs_bins)
+        if nb != 0 and not 2 <= nb <= MAX_NOCS_BINS:
+            raise ValueError(f"Student: nocs_bins must be 0 (regression) or 2..{MAX_NOCS_BINS}, got {nocs_bins}")
+        if nb:
+            self.kwargs["nocs_bins"] = nb
+        self.nocs_bins = nb
         self.box_context = bool(box_context)
         self.in_channels = 3 + (BOX_CONTEXT_CHANNELS if self.box_context else 0)
         self.crop_size = int(crop_size)
@@ -354,10 +407,11 @@ class Student(nn.Module):
         self.backbone = resnet(backbone, backbone_width, backbone_stages, self.in_channels)
         C = int(decoder_channels)
         self.decoder = Decoder(self.backbone.channels, C)
-        self.head = nn.Sequential(_cbr(C, C), nn.Conv2d(C, 5, 1))   # mask logit, NOCS (3), log_sigma
+        # mask logit, NOCS (3 values, or 3 x nocs_bins logits), log_sigma
+        self.head = nn.Sequential(_cbr(C, C), nn.Conv2d(C, 2 + 3 * (nb or 1), 1))
         with torch.no_grad():
             self.head[-1].bias.zero_()
-            self.head[-1].bias[4] = -2.0                              # sigma ~ 0.14 NOCS units at start
+            self.head[-1].bias[-1] = -2.0                             # sigma ~ 0.14 NOCS units at start
         Cs = int(score_channels)
         self.score_net = nn.Sequential(
             nn.Conv2d(C + 9, Cs, 3, 2, 1, bias=False), nn.BatchNorm2d(Cs), nn.ReLU(inplace=True),
@@ -399,10 +453,12 @@ class Student(nn.Module):
         return t, wins
 
     # -- network
-    def raw_maps(self, crops: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def raw_maps(self, crops: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
         """crops [B, in_channels, S, S] in [0, 1] -> (mask_logit [B, S, S], nocs [B, S, S, 3], log_sigma [B, S, S],
-        features [B, C, S/2, S/2]), float32. bf16 autocast where enabled (falls back to float32 once if
-        the bf16 kernels fail)."""
+        features [B, C, S/2, S/2], nocs_logits [B, S/2, S/2, 3, K] of a binned head or None), float32. bf16
+        autocast where enabled (falls back to float32 once if the bf16 kernels fail). A binned head's logits
+        stay at the decoder's resolution (bilinear resizing of 3K channels would cost as much as the network;
+        the loss pools the targets instead, losses.nocs_bins_loss) and only the decoded NOCS is resized."""
         B, _, S, S2 = crops.shape
         if crops.ndim != 4 or crops.shape[1] != self.in_channels or S != S2:
             raise ValueError(f"Student: crops must be [B, {self.in_channels}, S, S], got {tuple(crops.shape)}")
@@ -421,18 +477,27 @@ class Student(nn.Module):
             self._bf16_failed = True
             feat = self.decoder(self.backbone(x))
             out = self.head(feat)
-        out = F.interpolate(out.float(), size=(S, S), mode="bilinear", align_corners=False)
+        out = out.float()
+        if self.nocs_bins:
+            # channels-last: [B, h, w, C] is the output's memory order, so the bins are the fastest axis
+            logits = out.permute(0, 2, 3, 1)[..., 1:-1].unflatten(-1, (3, self.nocs_bins))
+            with torch.no_grad():
+                nocs = decode_nocs_bins(torch.softmax(logits, -1), size=S)
+            ms = F.interpolate(torch.stack([out[:, 0], out[:, -1]], 1), size=(S, S), mode="bilinear", align_corners=False)
+            return ms[:, 0], nocs, ms[:, 1].clamp(*LOG_SIGMA_RANGE), feat.float(), logits
+        out = F.interpolate(out, size=(S, S), mode="bilinear", align_corners=False)
         mask_logit = out[:, 0]
+        log_sigma = out[:, -1].clamp(*LOG_SIGMA_RANGE)
         nocs = 0.5 * torch.tanh(out[:, 1:4]).permute(0, 2, 3, 1)
-        log_sigma = out[:, 4].clamp(*LOG_SIGMA_RANGE)
-        return mask_logit, nocs, log_sigma, feat.float()
+        return mask_logit, nocs, log_sigma, feat.float(), None
 
     def forward(self, crops: Tensor) -> StudentPrediction:
-        """Prediction with gradients (training). crops [B, 3, S, S] float in [0, 1]."""
-        mask_logit, nocs, log_sigma, feat = self.raw_maps(crops)
+        """Prediction with gradients (training). crops [B, 3, S, S] float in [0, 1]. A binned head's ``nocs``
+        is decoded without gradient; its loss reads ``nocs_logits``."""
+        mask_logit, nocs, log_sigma, feat, logits = self.raw_maps(crops)
         fg = torch.sigmoid(mask_logit)
         return StudentPrediction(fg_prob=fg, nocs=nocs, weight=pnp_weight(fg.detach(), log_sigma.detach()),
-                                 log_sigma=log_sigma, features=feat, mask_logit=mask_logit)
+                                 log_sigma=log_sigma, features=feat, mask_logit=mask_logit, nocs_logits=logits)
 
     @torch.no_grad()
     def predict(self, crops: Tensor, tta_flip: bool = True) -> StudentPrediction:
@@ -441,13 +506,17 @@ class Student(nn.Module):
         crops = crops.to(self.device, torch.float32)
         p = self.forward(crops)
         if not tta_flip:
-            p.mask_logit = None
+            p.mask_logit = p.nocs_logits = None
             return p
         q = flip_prediction(self.forward(crops.flip(3)))
         fg = 0.5 * (p.fg_prob + q.fg_prob)
         ls = 0.5 * (p.log_sigma + q.log_sigma)
-        return StudentPrediction(fg_prob=fg, nocs=0.5 * (p.nocs + q.nocs), weight=pnp_weight(fg, ls),
-                                 log_sigma=ls, features=p.features)
+        if p.nocs_logits is not None:       # one decode of the averaged bin probabilities
+            nocs = decode_nocs_bins(0.5 * (torch.softmax(p.nocs_logits, -1) + torch.softmax(q.nocs_logits, -1)),
+                                    size=crops.shape[-1])
+        else:
+            nocs = 0.5 * (p.nocs + q.nocs)
+        return StudentPrediction(fg_prob=fg, nocs=nocs, weight=pnp_weight(fg, ls), log_sigma=ls, features=p.features)
 
     def predict_iou(self, pred: StudentPrediction, jac_map: Tensor) -> Tensor:
         """Predicted 3D IoU [B] in [0, 1] of the PnP box, from pred.features (with gradient) and the

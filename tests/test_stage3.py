@@ -424,7 +424,7 @@ class _EquivariantStudent(Student):
         oz = h - F.conv2d(crops.flip(3), self.k_any, padding=2).flip(3)
         nocs = 0.5 * torch.tanh(torch.stack([a[:, 1], a[:, 2], oz[:, 0]], -1))
         feat = F.avg_pool2d(crops.mean(1, keepdim=True).expand(-1, 64, -1, -1), 2)
-        return a[:, 0], nocs, a[:, 3].clamp(-7, 3), feat
+        return a[:, 0], nocs, a[:, 3].clamp(-7, 3), feat, None
 
 
 def test_tta_is_identity_for_an_equivariant_model():

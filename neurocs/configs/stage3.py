@@ -35,6 +35,8 @@ class Stage3Config:
     score_every: int = 1  # train the score head (and run its PnP for the IoU targets) on every this many-th step only; the other steps train mask / NOCS / uncertainty alone (1 = every step)
     size_noise: float = 0.05  # relative size perturbation (like a detector's) for the PnP in training
     nocs_loss: Literal["l2", "l1", "smooth_l1"] = "l2"  # NOCS regression loss (stage3_student/losses.py: L1 shrinks the NOCS map less toward the mean)
+    nocs_bins: int = 0  # 0 = the NOCS regressed (nocs_loss); K > 0 = the NOCS paper's classification head: K bins per axis, two-hot cross-entropy, decoded from the most likely bin and its neighbours (stage3_student/model.py decode_nocs_bins; nocs_loss then unused)
+    nocs_weighting: Literal["nocs", "metric"] = "nocs"  # the NOCS loss per axis in NOCS units, or times the car's size along the axis over its mean size (metric: a centimetre weighs alike on every axis, as in the PnP)
     bf16: bool | Literal["auto"] = False  # bf16 autocast: true, false, or auto = only where the device has native bf16 (AMX / AVX512-BF16, CUDA bf16; neurocs.utils.hw); 1.4-1.7x float32 training throughput on AMX (bench_stage3), ~4x slower where emulated
     num_workers: int = 0  # data-loader worker processes (0 = in the main process, with a prefetch thread)
     prefetch: int = 2  # batches built ahead by the prefetch thread when num_workers = 0 (0 = synchronous)

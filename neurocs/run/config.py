@@ -77,6 +77,7 @@ RANGES: dict[str, tuple] = {
                                         "w_score", "size_noise", "num_workers", "prefetch")},
     **{f"stage3.{k}": _POS for k in ("lr", "enlarge", "pnp_huber_delta")},
     "stage3.crop_size": (lambda v: v >= 8, "must be >= 8"),
+    "stage3.nocs_bins": (lambda v: v == 0 or 2 <= v <= 256, "must be 0 (regression) or in 2..256"),
     "stage3.warmup_frac": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
     "stage3.holdout_fraction": (lambda v: 0 <= v < 1, "must be in [0, 1)"),
     "stage4.splits": _NONEMPTY, "stage4.fg_threshold": _FRACTION,
