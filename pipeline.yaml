@@ -36,7 +36,11 @@ stage3:
                             #   fusion and the student's error better than at 1.0 and at 2.0 on 2 worlds x 3 seeds (docs/RESULTS.md)
   epochs: 50                # ~290 s of float32 training on 2 cores of ~200 GFLOP/s (bench_student)
   lr: 0.004
-  nocs_loss: l1             # measured over 3 seeds: PnP + fusion 9.92 +- 1.36 AP40 3D Mod vs 5.88 +- 1.62 with l2 (README)
+  nocs_bins: 32             # the NOCS paper's binned head (32 bins per axis, two-hot cross-entropy) instead of L1 regression:
+                            #   it follows one mode where a crop does not tell front from back (docs/DESIGN.md §1.3)
+  mask_loss: bce            # with the binned head the mask needs BCE and 3x its weight to keep up (bench_student r8)
+  w_mask: 3.0
+  nocs_loss: l1             # the regression's loss where nocs_bins is 0 (paper's head: configs/kitti.yaml)
   holdout_fraction: 0.15    # train frames kept out of training: stage 4 calibrates pnp_fusion_ivw on them
   val_every: 10
   bf16: auto                # bf16 only where the CPU (or GPU) has native bf16: 1.25x here at the same error (README)

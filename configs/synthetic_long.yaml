@@ -43,6 +43,9 @@ stage3:
   enlarge: 1.5
   epochs: 64                # ~2,900 steps on the 85 % of the train frames not held out (the default: 50 epochs, ~750)
   lr: 0.004
+  nocs_bins: 32             # the default's binned NOCS head, BCE mask at 3x weight (pipeline.yaml)
+  mask_loss: bce
+  w_mask: 3.0
   nocs_loss: l1
   val_every: 8
   bf16: auto
