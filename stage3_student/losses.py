@@ -1,13 +1,14 @@
 """Losses of the student and the PnP inside the training loop (targets of the IoU score head).
 
-* mask: L2 between ``fg_prob`` and the soft GT mask, mean over all crop pixels.
+* mask: L2 between ``fg_prob`` and the soft GT mask, or (``mask_loss: bce``, the synthetic default's) the
+  binary cross-entropy of the mask logit with it; mean over all crop pixels.
 * NOCS (``kind``): ``l2`` squared error summed over the 3 channels; ``l1`` absolute error summed over the
   channels (its minimizer is the median, so it regresses less toward the mean NOCS than L2 does: a shrunk
   NOCS map puts the car too close through PnP); ``smooth_l1`` Huber with beta = SMOOTH_L1_BETA NOCS units
-  (L2 below, L1 above); each a mean over the pixels where the GT mask > 0.5. ``bins`` (a binned head,
-  :func:`nocs_bins_loss`): the cross-entropy of each axis's bin logits with the two-hot target (the NOCS
-  value split between its two nearest bin centres in proportion to its distance from them, so that the
-  decoded mean of a distribution on those two bins is the value itself: the loss of Distribution Focal
+  (L2 below, L1 above); each a mean over the pixels where the GT mask > 0.5. A binned head
+  (``stage3.nocs_bins``, :func:`nocs_bins_loss`): the cross-entropy of each axis's bin logits with the
+  two-hot target (the NOCS value split between its two nearest bin centres in proportion to its distance
+  from them, so that the decoded mean of a distribution on those two bins is the value itself: the loss of Distribution Focal
   Loss, Li et al. 2020), summed over the axes, mean over the same pixels. ``metric`` channel weights
   (``nocs_weighting: metric``) multiply each axis's error by the car's size along it over the mean of its
   three sizes: the loss then weighs a centimetre alike on every axis, as the PnP's residuals do (on NOCS
@@ -39,8 +40,9 @@ from neurocs.geometry.pnp import solve_pnp_4dof
 from .data import Batch
 from .model import StudentPrediction, jacobian_map
 
-__all__ = ["mask_loss", "nocs_loss", "nocs_bins_loss", "two_hot", "nocs_channel_weights", "uncertainty_nll", "score_loss", "PnPOptions", "ScoreTargets",
-           "pnp_on_batch", "crop_correspondences", "box_iou_pairs", "LossTerms"]
+__all__ = ["mask_loss", "nocs_loss", "nocs_bins_loss", "two_hot", "pooled_two_hot", "nocs_channel_weights",
+           "uncertainty_nll", "score_loss", "PnPOptions", "ScoreTargets", "pnp_on_batch", "crop_correspondences",
+           "box_iou_pairs", "LossTerms"]
 
 
 def mask_loss(fg_prob: Tensor, mask: Tensor, kind: str = "l2", logit: Tensor | None = None) -> Tensor:

@@ -31,11 +31,13 @@ def _args(tmp: Path, runs: str = "runs") -> list[str]:
 # tiny_run (tests/conftest.py): the tiny config run once per session, shared with tests/test_report.py
 
 
-def _artifact(tmp: Path, stage: str, runs: str = "runs") -> Path:
-    """The published artifact of the tiny config's own key (other tests add artifacts of other keys)."""
+def _artifact(tmp: Path, stage: str, runs: str = "runs", sets: tuple[str, ...] = ()) -> Path:
+    """The published artifact of the tiny config's own key (other tests add artifacts of other keys), or of
+    the tiny config with the overrides ``sets``."""
     from neurocs.run.config import load_config
     from neurocs.run.pipeline import pipeline_status
-    cfg = load_config(TINY, [f"run.runs_dir={tmp / runs}", f"dataset.root={tmp / 'data'}", "run.progress=false"])
+    cfg = load_config(TINY, [f"run.runs_dir={tmp / runs}", f"dataset.root={tmp / 'data'}", "run.progress=false",
+                             *sets])
     key = {s.name: s.key for s in pipeline_status(cfg)}[stage]
     path = tmp / runs / "tiny" / stage / key
     assert (path / "manifest.json").exists(), f"{stage} {key} is not published"
@@ -256,12 +258,8 @@ def test_floor_stage2_labels(tiny_run):
     assert rendered["median_cm"] < 30.0 and rendered["coverage"] > 0.8
 
 
-@pytest.mark.quality
-def test_floor_stage3_student(tiny_run):
-    """The student's median NOCS error (exact NOCS, val) is below 85 % of that of predicting the cube centre
-    (o = 0, measured here on the same val instances)."""
-    tmp, _ = tiny_run
-    m3 = json.loads((_artifact(tmp, "stage3_student") / "manifest.json").read_text())["metrics"]
+def _zero_nocs_cm(tmp: Path) -> float:
+    """The median NOCS error (cm, exact NOCS, the tiny world's val cars) of predicting the cube centre o = 0."""
     from neurocs.data.dataset import KittiDataset
     cfg = _tiny_cfg(tmp)
     ds = KittiDataset(_world(tmp), "val", cfg.dataset, load_lidar=False, load_depth=False)
@@ -269,9 +267,41 @@ def test_floor_stage3_student(tiny_run):
     for fid in ds.frame_ids:
         for v in ds.frame_instances(ds.frame(fid)):
             zero.append(np.linalg.norm(v.exact_nocs[v.exact_mask] * v.size_lhw, axis=-1) * 100)
-    zero_cm = float(np.median(np.concatenate(zero)))
+    return float(np.median(np.concatenate(zero)))
+
+
+@pytest.mark.quality
+def test_floor_stage3_student(tiny_run):
+    """The student's median NOCS error (exact NOCS, val) is below 85 % of that of predicting the cube centre
+    (o = 0, measured here on the same val instances)."""
+    tmp, _ = tiny_run
+    m3 = json.loads((_artifact(tmp, "stage3_student") / "manifest.json").read_text())["metrics"]
+    zero_cm = _zero_nocs_cm(tmp)
     print(f"\n[quality] student vs exact NOCS: median {m3['exact_nocs_err_cm_median']:.1f} cm; o = 0: {zero_cm:.1f} cm")
     assert m3["exact_nocs_err_cm_median"] < 0.85 * zero_cm
+
+
+BINNED = ("stage3.nocs_bins=32", "stage3.mask_loss=bce", "stage3.w_mask=3")   # the default's (pipeline.yaml) head
+MASK_IOU_FLOOR = 0.6   # binned tiny student 0.712; the same with lr 1e-9 (untrained) 0.358 (docs/TESTING.md)
+
+
+@pytest.mark.quality
+def test_floor_stage3_binned_student(tiny_run):
+    """The binned NOCS head (pipeline.yaml's student head) trained on the tiny run's labels: the same floor
+    as the regression head's, and a mask IoU floor (measured: 111 cm vs 170 for o = 0, mask IoU 0.712;
+    untrained, lr 1e-9: 204 cm, 0.358)."""
+    from click.testing import CliRunner
+    from neurocs.run.cli import main
+    tmp, _ = tiny_run
+    sets = [a for kv in BINNED for a in ("--set", kv)]
+    r = CliRunner().invoke(main, _args(tmp) + sets + ["run", "--stages", "3"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    m3 = json.loads((_artifact(tmp, "stage3_student", sets=BINNED) / "manifest.json").read_text())["metrics"]
+    zero_cm = _zero_nocs_cm(tmp)
+    print(f"\n[quality] binned student vs exact NOCS: median {m3['exact_nocs_err_cm_median']:.1f} cm "
+          f"(o = 0: {zero_cm:.1f} cm), mask IoU {m3['exact_mask_iou']:.3f}")
+    assert m3["exact_nocs_err_cm_median"] < 0.85 * zero_cm
+    assert m3["exact_mask_iou"] > MASK_IOU_FLOOR
 
 
 @pytest.mark.quality
