@@ -1,11 +1,11 @@
 # A longer synthetic run (issue 14's "longer configuration"): 3x the world, 4x the student's steps (64 epochs on
-# 3x the cars), L1 NOCS loss, bf16 only where the CPU has native bf16 (stage3.bf16: auto).
-# Measured (seed 0, the default's student with its crop 1.5x the box; 2-core Sapphire-Rapids-class Xeon with
-# AMX, float32 matmul 286 GFLOP/s, bf16 auto, alone): stage 3 591 s, stage 4 35 s, peak RSS 1.86 GB with stages
-# 1-2 from the cache (their first run: stage 1 1,155 s shared with a CI run, not a timing claim, stage 2 76 s,
-# peak RSS 2.56 GB). AP40 3D Moderate on its val split (docs/RESULTS.md): base 12.38, pnp 25.30
-# (2.04x), pnp_fusion 42.30 (3.42x), pnp_fusion_ivw 41.60 (3.36x), oracle 49.60; student 10.6 cm against the
-# exact NOCS (labels 5.4), mask IoU 0.849.
+# 3x the cars), the default's binned NOCS head, bf16 only where the CPU has native bf16 (stage3.bf16: auto).
+# Measured (seed 0, the default's student: binned head, crop 1.5x the box; 2-core Sapphire-Rapids-class Xeon
+# with AMX, float32 matmul 309 GFLOP/s at its report, bf16 auto, alone): stage 3 630 s, stage 4 32 s, peak RSS
+# 1.92 GB with stages 1-2 from the cache (their first run: stage 1 1,155 s shared with a CI run, not a timing
+# claim, stage 2 76 s, peak RSS 2.56 GB). AP40 3D Moderate on its val split (docs/RESULTS.md): base 12.38, pnp
+# 36.30 (2.93x), pnp_fusion 52.66 (4.25x), pnp_fusion_ivw 45.32 (3.66x), oracle 49.60; student 9.2 cm against
+# the exact NOCS (labels 5.4), mask IoU 0.866 (the regression head: pnp 25.30, student 10.6 cm, IoU 0.849).
 #   neurocs-pipeline --config configs/synthetic_long.yaml run --stages all
 # Relative paths resolve against this folder.
 run:
