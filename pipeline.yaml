@@ -34,7 +34,7 @@ stage3:
   crop_size: 64
   enlarge: 1.5              # the crop 1.5x the box, with some context (paper: 1.0, configs/kitti.yaml): pnp, the paper's
                             #   fusion and the student's error better than at 1.0 and at 2.0 on 2 worlds x 3 seeds (docs/RESULTS.md)
-  epochs: 50                # ~290 s of float32 training on 2 cores of ~200 GFLOP/s (bench_student)
+  epochs: 50                # stage 3 176 s in float32 at 316 GFLOP/s (2 cores): ~5.8 min scaled to 160 GFLOP/s
   lr: 0.004
   nocs_bins: 32             # the NOCS paper's binned head (32 bins per axis, two-hot cross-entropy) instead of L1 regression:
                             #   it follows one mode where a crop does not tell front from back (docs/DESIGN.md §1.3)
