@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from neurocs.run.config import ConfigError, load_config
 from stage3_student.losses import (nocs_bins_loss, nocs_channel_weights, nocs_loss, pooled_two_hot, two_hot)
-from stage3_student.model import (Student, StudentPrediction, bin_centres, decode_nocs_bins, flip_prediction,
+from stage3_student.model import (Student, bin_centres, decode_nocs_bins, flip_prediction,
                                   load_student)
 
 torch.set_num_threads(2)
